@@ -1,0 +1,173 @@
+"""Convex support polygons: exact projection, signed distance, CoP weights (Eq. 13).
+
+A polygon is an (N, 2) array of corners in counter-clockwise order, world
+frame, m. Batches of polygons with different corner counts are padded to one N
+by repeating the first corner (`pad_corners`); a repeated corner makes a
+zero-length edge, which every function here treats as absent, so no mask has
+to reach the maths.
+"""
+
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def _cross(u, v):
+  return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def _edges(corners):
+  return corners, jnp.roll(corners, -1, axis=-2) - corners
+
+
+def project(point, corners, metric=None):
+  """Nearest point of the polygon to `point`, exactly.
+
+  Args:
+    point: (2,) m.
+    corners: (N, 2) counter-clockwise convex polygon (repeats allowed), m.
+    metric: optional (2,) positive diagonal D; the projection then minimises
+      (y − point)ᵀ D (y − point). Implemented by scaling both axes by √D, which
+      maps the polygon to another convex polygon.
+
+  Returns:
+    (2,) the projection, m.
+  """
+  if metric is not None:
+    scale = jnp.sqrt(metric)
+    return project(point * scale, corners * scale) / scale
+  start, edge = _edges(corners)
+  rel = point - start
+  inside = jnp.all(_cross(edge, rel) >= 0.0)
+  len2 = jnp.sum(edge * edge, axis=-1)
+  t = jnp.clip(jnp.sum(rel * edge, axis=-1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+  foot = start + t[:, None] * edge
+  nearest = foot[jnp.argmin(jnp.sum((point - foot) ** 2, axis=-1))]
+  return jnp.where(inside, point, nearest)
+
+
+def signed_distance(point, corners):
+  """Distance from `point` to the polygon, m: > 0 outside, < 0 inside."""
+  start, edge = _edges(corners)
+  rel = point - start
+  length = jnp.sqrt(jnp.sum(edge * edge, axis=-1))
+  real = length > 0
+  # Inside: the smallest distance to an edge's supporting line.
+  line = _cross(edge, rel) / jnp.where(real, length, 1.0)
+  depth = jnp.min(jnp.where(real, line, jnp.inf))
+  outside = jnp.linalg.norm(point - project(point, corners))
+  return jnp.where(depth >= 0.0, -depth, outside)
+
+
+def cop_weights(point, corners):
+  """Weights β ≥ 0, Σβ = 1 with Σ β_i q_i = point, for a point in the polygon (Eq. 13).
+
+  β is not unique for N > 3; this returns the barycentric coordinates in the
+  triangle of the fan from corner 0 that holds the point.
+  """
+  n = corners.shape[-2]
+  q0, qi, qj = corners[0], corners[1:-1], corners[2:]
+  area = _cross(qi - q0, qj - q0)
+  safe = jnp.where(area > 0, area, 1.0)
+  l1 = _cross(point - q0, qj - q0) / safe
+  l2 = _cross(qi - q0, point - q0) / safe
+  l0 = 1.0 - l1 - l2
+  worst = jnp.where(area > 0, jnp.minimum(jnp.minimum(l0, l1), l2), -jnp.inf)
+  k = jnp.argmax(worst)
+  lam = jnp.clip(jnp.stack([l0[k], l1[k], l2[k]]), 0.0, None)
+  lam = lam / jnp.sum(lam)
+  beta = jnp.zeros((n,), corners.dtype)
+  return beta.at[0].add(lam[0]).at[k + 1].add(lam[1]).at[k + 2].add(lam[2])
+
+
+def rectangle(center, length, width, dtype=np.float64):
+  """Counter-clockwise corners of an axis-aligned foot, long side along x, m."""
+  cx, cy = center
+  hx, hy = 0.5 * length, 0.5 * width
+  return np.array(
+      [[cx - hx, cy - hy], [cx + hx, cy - hy], [cx + hx, cy + hy], [cx - hx, cy + hy]],
+      dtype=dtype)
+
+
+def pad_corners(polygons: Sequence[np.ndarray], n: int | None = None):
+  """Stacks polygons of different corner counts into (B, N, 2) plus a (B, N) mask.
+
+  Padding repeats each polygon's first corner (see the module docstring).
+  """
+  counts = [len(p) for p in polygons]
+  if not counts:
+    raise ValueError("pad_corners: no polygons given")
+  n = max(counts) if n is None else n
+  if n < max(counts):
+    raise ValueError(f"pad_corners: n={n} is smaller than the largest polygon ({max(counts)})")
+  out = np.empty((len(polygons), n, 2))
+  mask = np.zeros((len(polygons), n), bool)
+  for b, poly in enumerate(polygons):
+    poly = np.asarray(poly, float)
+    out[b] = poly[0]
+    out[b, :len(poly)] = poly
+    mask[b, :len(poly)] = True
+  return out, mask
+
+
+def fill_masked(corners, mask):
+  """Replaces masked-out corners by corner 0, which makes them zero-length edges."""
+  if mask is None:
+    return corners
+  return jnp.where(mask[..., None], corners, corners[..., :1, :])
+
+
+def check_polygon(name, corners, mask=None):
+  """Raises ValueError unless every polygon in `corners` (..., N, 2) is valid.
+
+  Valid: finite, at least 3 unmasked corners (a leading run), counter-clockwise,
+  strictly convex (no repeated or collinear corners), and winding once.
+  The message names the field and, in a batch, the first bad polygon.
+  """
+  corners = np.asarray(corners, float)
+  if corners.ndim < 2 or corners.shape[-1] != 2:
+    raise ValueError(f"{name}: expected shape (..., N, 2), got {corners.shape}")
+  if not np.all(np.isfinite(corners)):
+    raise ValueError(f"{name}: contains NaN or inf")
+  n = corners.shape[-2]
+  if mask is None:
+    mask = np.ones(corners.shape[:-1], bool)
+  try:
+    mask = np.broadcast_to(np.asarray(mask, bool), corners.shape[:-1])
+  except ValueError:
+    raise ValueError(f"corner_mask: shape {np.shape(mask)} does not match {name} "
+                     f"{corners.shape}") from None
+  poly = corners.reshape(-1, n, 2)
+  mask = mask.reshape(-1, n)
+  count = mask.sum(-1)
+  idx = np.arange(n)
+  nxt = np.where(idx + 1 < count[:, None], idx + 1, 0)
+  edge = np.take_along_axis(poly, nxt[..., None], axis=1) - poly
+  turn = _cross_np(edge, np.take_along_axis(edge, nxt[..., None], axis=1))
+  scale = np.max(np.abs(poly - poly[:, :1]), axis=(1, 2)) ** 2 + 1e-300
+  length2 = np.sum(edge**2, axis=-1)
+  angle = np.arctan2(edge[..., 1], edge[..., 0])
+  dturn = np.mod(np.take_along_axis(angle, nxt, axis=1) - angle, 2 * np.pi)
+  winding = np.sum(np.where(mask, dturn, 0.0), axis=-1) / (2 * np.pi)
+
+  def fail(bad, what):
+    bad = np.flatnonzero(bad)
+    if bad.size:
+      where = name + (f" [polygon {bad[0]}]" if len(poly) > 1 else "")
+      raise ValueError(f"{where}: {what}")
+
+  fail(~mask[:, 0] | np.any(mask[:, 1:] & ~mask[:, :-1], axis=1),
+       "the corner mask must keep a leading run of corners")
+  fail(count < 3, "needs at least 3 corners")
+  fail(np.any(mask & (length2 <= 1e-12 * scale[:, None]), axis=1),
+       "degenerate (repeated corners)")
+  fail(np.all(np.where(mask, turn < 0, True), axis=1), "corners are clockwise; give them "
+       "counter-clockwise")
+  fail(np.any(mask & (turn <= 1e-9 * scale[:, None]), axis=1),
+       "not strictly convex (a reflex or collinear corner)")
+  fail(winding > 1.5, "self-intersecting (the corners wind more than once)")
+
+
+def _cross_np(u, v):
+  return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
