@@ -103,19 +103,55 @@ class StepPlan(NamedTuple):
 
 
 class _Reduced(NamedTuple):
-  """Per-axis coefficients of J in z = (p, d, e): r_j = cp_j p + cd_j d + ce_j e + h_j."""
-  w: jax.Array   # (3, 2) weights Q, R, C
-  cp: jax.Array  # (3,)
-  cd: jax.Array  # (3,)
-  ce: jax.Array  # (3,)
-  h: jax.Array   # (3, 2)
+  """J per axis in z = (p, d, e) with A = 2 − e^{ωT}:
+
+  r1 = e − d − 2p          (r_cmp,f − r_cop,0, weight Q)
+  r2 = d                   (r_cmp,0 − r_cop,0, weight R)
+  r3 = aξ0 + A(p + d) − e  (ξ_f − r_cmp,f,     weight C)
+
+  Fields are (2,) arrays over x, y (A is a scalar); the Hessian entries
+  h·· are those of J, written out so that every operation stays elementwise.
+  """
+  Q: jax.Array
+  R: jax.Array
+  C: jax.Array
+  A: jax.Array
+  a_xi: jax.Array
   d_lo: jax.Array
   d_hi: jax.Array
   e_lo: jax.Array
   e_hi: jax.Array
 
-  def hess(self, u, v):
-    return 2.0 * jnp.sum(self.w * (u * v)[:, None], axis=0)
+  @property
+  def hpp(self):
+    return 2.0 * (4.0 * self.Q + self.C * self.A**2)
+
+  @property
+  def hpd(self):
+    return 2.0 * (2.0 * self.Q + self.C * self.A**2)
+
+  @property
+  def hpe(self):
+    return -2.0 * (2.0 * self.Q + self.C * self.A)
+
+  @property
+  def hdd(self):
+    return 2.0 * (self.Q + self.R + self.C * self.A**2)
+
+  @property
+  def hde(self):
+    return -2.0 * (self.Q + self.C * self.A)
+
+  @property
+  def hee(self):
+    return 2.0 * (self.Q + self.C)
+
+  def residuals(self, p, d, e):
+    return e - d - 2.0 * p, d, self.a_xi + self.A * (p + d) - e
+
+  def cost(self, p, d, e):
+    r1, r2, r3 = self.residuals(p, d, e)
+    return self.Q * r1**2 + self.R * r2**2 + self.C * r3**2
 
 
 class _Inner(NamedTuple):
@@ -128,17 +164,9 @@ class _Inner(NamedTuple):
 
 def _reduce(problem: StepProblem) -> _Reduced:
   a = jnp.exp(problem.omega * problem.swing_time)
-  one = jnp.ones_like(a)
-  zero = jnp.zeros_like(problem.xi0)
-  # r1 = cmp_f − cop, r2 = cmp_0 − cop, r3 = ξ_f − cmp_f with cmp_0 = p + d,
-  # cmp_f = e − p − d, e = footstep + stance.
-  cp = jnp.stack([-2.0 * one, 0.0 * one, 2.0 - a])
-  cd = jnp.stack([-1.0 * one, one, 2.0 - a])
-  ce = jnp.stack([one, 0.0 * one, -one])
-  h = jnp.stack([zero, zero, a * problem.xi0])
-  w = jnp.stack([problem.Q, problem.R, problem.C])
   twice = 2.0 * problem.stance
-  return _Reduced(w, cp, cd, ce, h, -problem.cmp_offset_max, problem.cmp_offset_max,
+  return _Reduced(problem.Q, problem.R, problem.C, 2.0 - a, a * problem.xi0,
+                  -problem.cmp_offset_max, problem.cmp_offset_max,
                   problem.step_min + twice, problem.step_max + twice)
 
 
@@ -150,40 +178,43 @@ def _clamp_min(g, h, lo, hi):
 
 
 def _inner(m: _Reduced, p) -> _Inner:
-  """Exact minimiser over the (d, e) boxes for a fixed CoP p, and V's derivatives."""
-  base = m.cp[:, None] * p + m.h                     # (3, 2)
-  hdd, hde, hee = m.hess(m.cd, m.cd), m.hess(m.cd, m.ce), m.hess(m.ce, m.ce)
-  gd = 2.0 * jnp.sum(m.w * base * m.cd[:, None], axis=0)
-  ge = 2.0 * jnp.sum(m.w * base * m.ce[:, None], axis=0)
+  """Exact minimiser over the (d, e) boxes for a fixed CoP p, and V's derivatives.
+
+  The 2-variable box QP's optimum is the interior stationary point if that is
+  feasible, else the best of the clamped minimisers on the four box edges.
+  """
+  hdd, hde, hee = m.hdd, m.hde, m.hee
+  r1, _, r3 = m.residuals(p, 0.0, 0.0)          # J's gradient at d = e = 0
+  gd = 2.0 * (-m.Q * r1 + m.A * m.C * r3)
+  ge = 2.0 * (m.Q * r1 - m.C * r3)
   det = hdd * hee - hde**2
-  ok = det > 1e-12 * (hdd * hee + 1e-30)
+  ok = det > 1e-12 * hdd * hee
   sdet = jnp.where(ok, det, 1.0)
-  d_int = (-hee * gd + hde * ge) / sdet
-  e_int = (hde * gd - hdd * ge) / sdet
-  feasible = ok & (d_int >= m.d_lo) & (d_int <= m.d_hi) & (e_int >= m.e_lo) & (e_int <= m.e_hi)
-  e_at_dlo = _clamp_min(ge + hde * m.d_lo, hee, m.e_lo, m.e_hi)
-  e_at_dhi = _clamp_min(ge + hde * m.d_hi, hee, m.e_lo, m.e_hi)
-  d_at_elo = _clamp_min(gd + hde * m.e_lo, hdd, m.d_lo, m.d_hi)
-  d_at_ehi = _clamp_min(gd + hde * m.e_hi, hdd, m.d_lo, m.d_hi)
-  d = jnp.stack([jnp.clip(d_int, m.d_lo, m.d_hi), m.d_lo, m.d_hi, d_at_elo, d_at_ehi])
-  e = jnp.stack([jnp.clip(e_int, m.e_lo, m.e_hi), e_at_dlo, e_at_dhi, m.e_lo, m.e_hi])
-  r = m.cd[None, :, None] * d[:, None] + m.ce[None, :, None] * e[:, None] + base  # (5,3,2)
-  cost = jnp.sum(m.w * r * r, axis=1)                # (5, 2)
-  cost = cost.at[0].set(jnp.where(feasible, cost[0], jnp.inf))
-  best = jnp.argmin(cost, axis=0)                     # (2,)
-  pick = lambda x: jnp.take_along_axis(x, best[None], axis=0)[0]
-  d, e, r = pick(d), pick(e), jnp.take_along_axis(r, best[None, None], axis=0)[0]
-  # V'(p) by Danskin; V''(p) the Schur complement of the free variables.
-  grad = 2.0 * jnp.sum(m.w * r * m.cp[:, None], axis=0)
-  hpp, hpd, hpe = m.hess(m.cp, m.cp), m.hess(m.cp, m.cd), m.hess(m.cp, m.ce)
-  d_free = (d > m.d_lo) & (d < m.d_hi)
-  e_free = (e > m.e_lo) & (e < m.e_hi)
+  d0 = (-hee * gd + hde * ge) / sdet
+  e0 = (hde * gd - hdd * ge) / sdet
+  feasible = ok & (d0 >= m.d_lo) & (d0 <= m.d_hi) & (e0 >= m.e_lo) & (e0 <= m.e_hi)
+  best_d, best_e = jnp.clip(d0, m.d_lo, m.d_hi), jnp.clip(e0, m.e_lo, m.e_hi)
+  best = jnp.where(feasible, m.cost(p, best_d, best_e), jnp.inf)
+  for d, e in ((m.d_lo, _clamp_min(ge + hde * m.d_lo, hee, m.e_lo, m.e_hi)),
+               (m.d_hi, _clamp_min(ge + hde * m.d_hi, hee, m.e_lo, m.e_hi)),
+               (_clamp_min(gd + hde * m.e_lo, hdd, m.d_lo, m.d_hi), m.e_lo),
+               (_clamp_min(gd + hde * m.e_hi, hdd, m.d_lo, m.d_hi), m.e_hi)):
+    cost = m.cost(p, d, e)
+    better = cost < best
+    best, best_d, best_e = (jnp.where(better, cost, best), jnp.where(better, d, best_d),
+                            jnp.where(better, e, best_e))
+  # V'(p) by Danskin; V''(p) the Schur complement over the free variables.
+  r1, _, r3 = m.residuals(p, best_d, best_e)
+  grad = 2.0 * (-2.0 * m.Q * r1 + m.A * m.C * r3)
+  hpp, hpd, hpe = m.hpp, m.hpd, m.hpe
+  d_free = (best_d > m.d_lo) & (best_d < m.d_hi)
+  e_free = (best_e > m.e_lo) & (best_e < m.e_hi)
   both = hpp - (hee * hpd**2 - 2 * hde * hpd * hpe + hdd * hpe**2) / sdet
   only_d = hpp - hpd**2 / jnp.where(hdd > 0, hdd, 1.0)
   only_e = hpp - hpe**2 / jnp.where(hee > 0, hee, 1.0)
   curv = jnp.where(d_free & e_free & ok, both,
                    jnp.where(d_free, only_d, jnp.where(e_free, only_e, hpp)))
-  return _Inner(d, e, jnp.sum(m.w * r * r), grad, curv)
+  return _Inner(best_d, best_e, jnp.sum(best), grad, curv)
 
 
 def _line_search(m: _Reduced, origin, direction, iterations):
@@ -227,8 +258,11 @@ def _line_search(m: _Reduced, origin, direction, iterations):
 @functools.partial(jax.jit, static_argnames="iterations")
 def _solve(problem: StepProblem, iterations: int = 8) -> StepPlan:
   dtype = jnp.result_type(problem.xi0)
-  corners = polygon.fill_masked(problem.corners, problem.corner_mask)
-  m = _reduce(problem)
+  # Work relative to the stance point: smaller numbers, less float32 rounding.
+  origin = problem.stance
+  corners = polygon.fill_masked(problem.corners, problem.corner_mask) - origin
+  xi0 = problem.xi0 - origin
+  m = _reduce(problem._replace(xi0=xi0, stance=jnp.zeros_like(origin)))
   search = jax.vmap(lambda o, v: _line_search(m, o, v, iterations))
 
   # Candidates: the interior minimiser (V separates by axis, so one search
@@ -251,13 +285,13 @@ def _solve(problem: StepProblem, iterations: int = 8) -> StepPlan:
   a = jnp.exp(problem.omega * problem.swing_time)
   cmp0 = p + inner.d
   gap = jnp.maximum(jnp.max((p - corners) @ inner.grad), 0.0)
-  scale = jnp.sum(m.w) * jnp.max(hi - lo) ** 2
+  scale = jnp.sum(m.Q + m.R + m.C) * jnp.max(hi - lo) ** 2
   return StepPlan(
-      cop=p,
-      cmp0=cmp0,
-      cmpf=inner.e - cmp0,
-      footstep=inner.e - problem.stance,
-      xi_f=a * (problem.xi0 - cmp0) + cmp0,
+      cop=p + origin,
+      cmp0=cmp0 + origin,
+      cmpf=inner.e - cmp0 + origin,
+      footstep=inner.e + origin,
+      xi_f=a * (xi0 - cmp0) + cmp0 + origin,
       cost=inner.cost,
       gap=gap,
       converged=gap <= jnp.sqrt(jnp.finfo(dtype).eps) * (inner.cost + scale),

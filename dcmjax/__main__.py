@@ -1,0 +1,5 @@
+import sys
+
+from dcmjax.cli import main
+
+sys.exit(main())

@@ -1,0 +1,91 @@
+"""The `dcmjax` command line."""
+
+import argparse
+import dataclasses
+import json
+import sys
+
+
+def _enable_compilation_cache():
+  import os
+
+  import jax
+  jax.config.update("jax_compilation_cache_dir", os.environ.get(
+      "DCMJAX_JAX_CACHE", os.path.expanduser("~/.cache/dcmjax/jax")))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _load_config(cls, path, overrides):
+  """A dataclass config from its defaults, then a JSON file, then flags; unknown keys fail."""
+  values = {}
+  if path:
+    try:
+      with open(path) as f:
+        values = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+      raise ValueError(f"--config {path}: cannot read it ({e})") from None
+    if not isinstance(values, dict):
+      raise ValueError(f"--config {path}: expected a JSON object")
+  values.update({k: v for k, v in overrides.items() if v is not None})
+  names = {f.name for f in dataclasses.fields(cls)}
+  unknown = sorted(set(values) - names)
+  if unknown:
+    raise ValueError(f"unknown config key(s) {unknown}; known: {sorted(names)}")
+  config = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+  for field in dataclasses.fields(cls):
+    value, default = getattr(config, field.name), field.default
+    if isinstance(default, tuple) and (not isinstance(value, tuple) or len(value) != len(default)):
+      raise ValueError(f"{field.name}: expected {len(default)} numbers, got {value!r}")
+  return config
+
+
+def _plan_step(args):
+  from dcmjax import plan_step
+  overrides = {k: getattr(args, k) for k in ("xi0", "Q", "R", "C", "stance", "cmp_offset_max",
+                                             "step_min", "step_max", "swing", "foot_length",
+                                             "foot_width")}
+  config = _load_config(plan_step.PlanConfig, args.config, overrides)
+  plan_step.run(config, args.out)
+
+
+def build_parser():
+  parser = argparse.ArgumentParser(
+      prog="dcmjax", description="DCM push recovery (PI law, DOB, reactive-step QP) in JAX.")
+  sub = parser.add_subparsers(dest="command", required=True)
+  p = sub.add_parser("plan-step", help="the paper's reactive-step planning example (Fig. 8)",
+                     description="Solves one reactive-step QP (Eq. 11-14) with the paper's "
+                     "values as defaults, prints the plan and writes plan.json and a "
+                     "Fig. 8-style plan.png.")
+  p.add_argument("--xi0", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                 help="initial DCM, m (default 0.15 0 0.94); Z sets omega")
+  for name in ("Q", "R", "C"):
+    p.add_argument(f"--{name}", type=float, nargs=2, metavar=("X", "Y"), help=f"Eq. 12 weight {name}")
+  p.add_argument("--stance", type=float, nargs=2, metavar=("X", "Y"), help="stance-foot centre, m")
+  p.add_argument("--cmp-offset-max", type=float, nargs=2, metavar=("X", "Y"),
+                 help="bound on |CMP - CoP| per axis, m")
+  p.add_argument("--step-min", type=float, nargs=2, metavar=("X", "Y"),
+                 help="lower bound on footstep - stance, m")
+  p.add_argument("--step-max", type=float, nargs=2, metavar=("X", "Y"),
+                 help="upper bound on footstep - stance, m")
+  p.add_argument("--swing", type=float, help="swing duration, s (default 0.5)")
+  p.add_argument("--foot-length", type=float, help="foot length along x, m (default 0.2)")
+  p.add_argument("--foot-width", type=float, help="foot width, m (default 0.1)")
+  p.add_argument("--config", help="JSON file overriding any PlanConfig key by name")
+  p.add_argument("--out", default="plan-step", help="output folder (default ./plan-step)")
+  p.set_defaults(func=_plan_step)
+  return parser
+
+
+def main(argv=None):
+  args = build_parser().parse_args(argv)
+  _enable_compilation_cache()
+  try:
+    args.func(args)
+  except ValueError as e:
+    print(f"dcmjax {args.command}: error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
