@@ -21,6 +21,22 @@ def _edges(corners):
   return corners, jnp.roll(corners, -1, axis=-2) - corners
 
 
+def nearest_edge(point, corners, metric=None):
+  """Index of the edge that holds the projection of an outside `point` (see `project`)."""
+  if metric is not None:
+    scale = jnp.sqrt(metric)
+    return nearest_edge(point * scale, corners * scale)
+  start, edge = _edges(corners)
+  rel = point - start
+  len2 = jnp.sum(edge * edge, axis=-1)
+  t = jnp.clip(jnp.sum(rel * edge, axis=-1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+  foot = start + t[:, None] * edge
+  dist = jnp.sum((point - foot) ** 2, axis=-1)
+  # Among equally near feet (a vertex), prefer the edge that sees the point.
+  facing = _cross(edge, rel) < 0
+  return jnp.argmin(jnp.where(len2 > 0, dist * jnp.where(facing, 1.0, 1.0 + 1e-6), jnp.inf))
+
+
 def project(point, corners, metric=None):
   """Nearest point of the polygon to `point`, exactly.
 

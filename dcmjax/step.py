@@ -48,6 +48,9 @@ import numpy as np
 from dcmjax import polygon
 
 
+_WALK = 3  # edges searched at most, a static budget
+
+
 class StepProblem(NamedTuple):
   """One reactive-step QP. All positions world frame, x-y.
 
@@ -103,61 +106,45 @@ class StepPlan(NamedTuple):
 
 
 class _Reduced(NamedTuple):
-  """J per axis in z = (p, d, e) with A = 2 − e^{ωT}:
+  """J per axis in z = (p, d, e), relative to the stance point:
 
-  r1 = e − d − 2p          (r_cmp,f − r_cop,0, weight Q)
-  r2 = d                   (r_cmp,0 − r_cop,0, weight R)
-  r3 = aξ0 + A(p + d) − e  (ξ_f − r_cmp,f,     weight C)
+  r1 = e − α,  α = d + 2p                 (r_cmp,f − r_cop,0, weight Q)
+  r2 = d                                  (r_cmp,0 − r_cop,0, weight R)
+  r3 = β − e,  β = a(ξ0 − p − d) + 2(p + d)  (ξ_f − r_cmp,f, weight C)
 
-  Fields are (2,) arrays over x, y (A is a scalar); the Hessian entries
-  h·· are those of J, written out so that every operation stays elementwise.
+  Fields are (2,) arrays over x, y; a = e^{ωT} is a scalar. Everything below
+  is written so that float32 loses no digits to cancellation: the weights are
+  badly scaled (1e-3..10 times a² up to ~600) in practice.
   """
   Q: jax.Array
   R: jax.Array
   C: jax.Array
-  A: jax.Array
-  a_xi: jax.Array
+  a: jax.Array
+  xi0: jax.Array
   d_lo: jax.Array
   d_hi: jax.Array
   e_lo: jax.Array
   e_hi: jax.Array
 
   @property
-  def hpp(self):
-    return 2.0 * (4.0 * self.Q + self.C * self.A**2)
+  def A(self):
+    return 2.0 - self.a
 
   @property
-  def hpd(self):
-    return 2.0 * (2.0 * self.Q + self.C * self.A**2)
-
-  @property
-  def hpe(self):
-    return -2.0 * (2.0 * self.Q + self.C * self.A)
-
-  @property
-  def hdd(self):
-    return 2.0 * (self.Q + self.R + self.C * self.A**2)
-
-  @property
-  def hde(self):
-    return -2.0 * (self.Q + self.C * self.A)
-
-  @property
-  def hee(self):
-    return 2.0 * (self.Q + self.C)
-
-  def residuals(self, p, d, e):
-    return e - d - 2.0 * p, d, self.a_xi + self.A * (p + d) - e
+  def W(self):
+    """QC/(Q + C): the weight of δ = β − α once e is free."""
+    total = self.Q + self.C
+    return self.Q * self.C / jnp.where(total > 0, total, 1.0)
 
   def cost(self, p, d, e):
-    r1, r2, r3 = self.residuals(p, d, e)
-    return self.Q * r1**2 + self.R * r2**2 + self.C * r3**2
+    return self.Q * (e - d - 2.0 * p) ** 2 + self.R * d**2 + self.C * (
+        self.a * (self.xi0 - p - d) + 2.0 * (p + d) - e) ** 2
 
 
 class _Inner(NamedTuple):
   d: jax.Array     # (2,)
   e: jax.Array     # (2,)
-  cost: jax.Array  # ()
+  cost: jax.Array  # (2,) V per axis
   grad: jax.Array  # (2,) dV/dp
   curv: jax.Array  # (2,) d²V/dp² on the current piece
 
@@ -165,122 +152,177 @@ class _Inner(NamedTuple):
 def _reduce(problem: StepProblem) -> _Reduced:
   a = jnp.exp(problem.omega * problem.swing_time)
   twice = 2.0 * problem.stance
-  return _Reduced(problem.Q, problem.R, problem.C, 2.0 - a, a * problem.xi0,
+  return _Reduced(problem.Q, problem.R, problem.C, a, problem.xi0,
                   -problem.cmp_offset_max, problem.cmp_offset_max,
                   problem.step_min + twice, problem.step_max + twice)
 
 
-def _clamp_min(g, h, lo, hi):
-  """argmin of ½h t² + g t on [lo, hi], for h ≥ 0."""
-  free = -g / jnp.where(h > 0, h, 1.0)
-  free = jnp.where(h > 0, free, jnp.where(g > 0, lo, hi))
-  return jnp.clip(free, lo, hi)
+def _safe_div(num, den):
+  return num / jnp.where(den > 0, den, 1.0)
 
 
 def _inner(m: _Reduced, p) -> _Inner:
   """Exact minimiser over the (d, e) boxes for a fixed CoP p, and V's derivatives.
 
-  The 2-variable box QP's optimum is the interior stationary point if that is
-  feasible, else the best of the clamped minimisers on the four box edges.
+  For fixed (p, d) the best e is the clamp of e* = α + C δ/(Q + C), a convex
+  combination of α and β, δ = β − α = a(ξ0 − p) − (a − 1) d. What is left is
+  a convex, piecewise-quadratic function of d with at most three pieces (e
+  free, at e_lo, at e_hi). Its minimum over the d box is the best of five
+  feasible candidates: each piece's stationary point and the two breakpoints,
+  all clamped to the box.
   """
-  hdd, hde, hee = m.hdd, m.hde, m.hee
-  r1, _, r3 = m.residuals(p, 0.0, 0.0)          # J's gradient at d = e = 0
-  gd = 2.0 * (-m.Q * r1 + m.A * m.C * r3)
-  ge = 2.0 * (m.Q * r1 - m.C * r3)
-  det = hdd * hee - hde**2
-  ok = det > 1e-12 * hdd * hee
-  sdet = jnp.where(ok, det, 1.0)
-  d0 = (-hee * gd + hde * ge) / sdet
-  e0 = (hde * gd - hdd * ge) / sdet
-  feasible = ok & (d0 >= m.d_lo) & (d0 <= m.d_hi) & (e0 >= m.e_lo) & (e0 <= m.e_hi)
-  best_d, best_e = jnp.clip(d0, m.d_lo, m.d_hi), jnp.clip(e0, m.e_lo, m.e_hi)
-  best = jnp.where(feasible, m.cost(p, best_d, best_e), jnp.inf)
-  for d, e in ((m.d_lo, _clamp_min(ge + hde * m.d_lo, hee, m.e_lo, m.e_hi)),
-               (m.d_hi, _clamp_min(ge + hde * m.d_hi, hee, m.e_lo, m.e_hi)),
-               (_clamp_min(gd + hde * m.e_lo, hdd, m.d_lo, m.d_hi), m.e_lo),
-               (_clamp_min(gd + hde * m.e_hi, hdd, m.d_lo, m.d_hi), m.e_hi)):
-    cost = m.cost(p, d, e)
-    better = cost < best
-    best, best_d, best_e = (jnp.where(better, cost, best), jnp.where(better, d, best_d),
-                            jnp.where(better, e, best_e))
-  # V'(p) by Danskin; V''(p) the Schur complement over the free variables.
-  r1, _, r3 = m.residuals(p, best_d, best_e)
-  grad = 2.0 * (-2.0 * m.Q * r1 + m.A * m.C * r3)
-  hpp, hpd, hpe = m.hpp, m.hpd, m.hpe
-  d_free = (best_d > m.d_lo) & (best_d < m.d_hi)
-  e_free = (best_e > m.e_lo) & (best_e < m.e_hi)
-  both = hpp - (hee * hpd**2 - 2 * hde * hpd * hpe + hdd * hpe**2) / sdet
-  only_d = hpp - hpd**2 / jnp.where(hdd > 0, hdd, 1.0)
-  only_e = hpp - hpe**2 / jnp.where(hee > 0, hee, 1.0)
-  curv = jnp.where(d_free & e_free & ok, both,
-                   jnp.where(d_free, only_d, jnp.where(e_free, only_e, hpp)))
-  return _Inner(best_d, best_e, jnp.sum(best), grad, curv)
+  Q, R, C, a, A, W = m.Q, m.R, m.C, m.a, m.A, m.W
+  u = m.xi0 - p
+  total = Q + C
+  share = _safe_div(C, total)
+  slope = 1.0 - share * (a - 1.0)                     # de*/dd
+  e_star0 = 2.0 * p + share * a * u                   # e* at d = 0
+
+  def e_of(d):
+    return jnp.clip(e_star0 + slope * d, m.e_lo, m.e_hi)
+
+  def clamped_e_min(e_b):  # the stationary d of the piece with e fixed at e_b
+    m1, m3 = e_b - 2.0 * p, a * u + 2.0 * p - e_b
+    return _safe_div(Q * m1 - C * A * m3, Q + R + C * A**2)
+
+  breaks = [_safe_div(e_b - e_star0, jnp.where(slope != 0, slope, 1.0)) for e_b in (m.e_lo, m.e_hi)]
+  free = _safe_div(W * (a - 1.0) * a * u, W * (a - 1.0) ** 2 + R)
+  candidates = [free, clamped_e_min(m.e_lo), clamped_e_min(m.e_hi)] + breaks
+  best, best_d = None, None
+  for d in candidates:
+    d = jnp.clip(d, m.d_lo, m.d_hi)
+    cost = m.cost(p, d, e_of(d))
+    if best is None:
+      best, best_d = cost, d
+    else:
+      better = cost < best
+      best, best_d = jnp.where(better, cost, best), jnp.where(better, d, best_d)
+  d = best_d
+  e_star = e_star0 + slope * d
+  e = jnp.clip(e_star, m.e_lo, m.e_hi)
+  e_free = (e_star > m.e_lo) & (e_star < m.e_hi)
+  d_free = (d > m.d_lo) & (d < m.d_hi)
+  # Residuals r1, r3; with e free they are shares of δ, free of cancellation.
+  delta = a * u - (a - 1.0) * d
+  r1 = jnp.where(e_free, share * delta, e - d - 2.0 * p)
+  r3 = jnp.where(e_free, _safe_div(Q, total) * delta, a * (u - d) + 2.0 * (p + d) - e)
+  grad = 2.0 * (-2.0 * Q * r1 + A * C * r3)            # Danskin
+  # V'' on the current piece, each form a ratio of sums of squares.
+  curv = jnp.where(
+      e_free,
+      jnp.where(d_free, 2.0 * a**2 * _safe_div(W * R, W * (a - 1.0) ** 2 + R), 2.0 * W * a**2),
+      jnp.where(d_free,
+                2.0 * _safe_div(4.0 * Q * R + (Q + R) * C * A**2, Q + R + C * A**2),
+                2.0 * (4.0 * Q + C * A**2)))
+  return _Inner(d, e, Q * r1**2 + R * d**2 + C * r3**2, grad, curv)
 
 
 def _line_search(m: _Reduced, origin, direction, iterations):
   """Minimises φ(t) = V(origin + t·direction) over t ∈ [0, 1], exactly.
 
-  φ is convex, C¹ and piecewise quadratic, so φ' is monotone and piecewise
-  linear. A bracketed Newton iteration finds its root: the Newton step of the
-  current piece when it stays inside the bracket (exact once the piece is the
-  right one), bisection otherwise. A last unsafeguarded Newton step makes the
-  result a fixed point whose derivative is the implicit one.
+  φ is convex, C¹ and piecewise quadratic, so its slope φ' is monotone and
+  piecewise linear. After the two ends, a bracketed root search on φ' takes
+  the Newton step of the current piece when it stays inside the bracket
+  (exact once the piece is the right one), else the secant of the bracket
+  (exact once both ends share the root's piece), and bisects whenever two
+  steps have not halved the bracket. A last Newton step makes the result a
+  fixed point whose derivative is the implicit one. All `iterations + 4`
+  evaluations run in one loop, one `_inner` each.
 
-  Returns the point and its `_Inner`.
+  Returns (t, the point, its `_Inner`).
   """
-  def slope(t):
+  dtype = origin.dtype
+  zero = jnp.zeros((), dtype)
+  last = iterations + 3
+  tol = 64 * jnp.finfo(dtype).eps  # in t, which spans [0, 1]
+
+  def body(k, state):
+    t, lo, s_lo, c_lo, hi, s_hi, c_hi, widths, ends, _ = state
     inner = _inner(m, origin + t * direction)
-    return inner, inner.grad @ direction, inner.curv @ direction**2
+    s, c = inner.grad @ direction, inner.curv @ direction**2
+    # k = 0 evaluates t = 0 and k = 1 t = 1; they start the bracket.
+    ends = jnp.where(k == 0, ends.at[0].set(s), jnp.where(k == 1, ends.at[1].set(s), ends))
+    left = jnp.where(k == 0, True, jnp.where(k == 1, False, s < 0))
+    lo, s_lo, c_lo = jnp.where(left, t, lo), jnp.where(left, s, s_lo), jnp.where(left, c, c_lo)
+    hi, s_hi, c_hi = jnp.where(left, hi, t), jnp.where(left, s_hi, s), jnp.where(left, c_hi, c)
 
-  zero, one = jnp.zeros((), origin.dtype), jnp.ones((), origin.dtype)
-  _, s_lo, _ = slope(zero)
-  _, s_hi, _ = slope(one)
+    def usable(x):  # strictly inside the bracket: a new point
+      return (x > lo + tol) & (x < hi - tol)
 
-  def body(_, state):
-    t, lo, hi = state
-    _, s, c = slope(t)
-    lo, hi = jnp.where(s < 0, t, lo), jnp.where(s < 0, hi, t)
     newton = t - s / jnp.where(c > 0, c, 1.0)
-    inside = (c > 0) & (newton >= lo) & (newton <= hi)
-    return jnp.where(inside, newton, 0.5 * (lo + hi)), lo, hi
+    # The two-tangent model: the tangent at lo up to where it meets the
+    # tangent at hi, then that one. Exact with one kink between the ends.
+    kink = (s_hi - s_lo + c_lo * lo - c_hi * hi) / jnp.where(c_lo != c_hi, c_lo - c_hi, 1.0)
+    on_lo = (c_lo == c_hi) | (s_lo + c_lo * (kink - lo) >= 0)
+    model = jnp.where(on_lo, lo - s_lo / jnp.where(c_lo > 0, c_lo, 1.0),
+                      hi - s_hi / jnp.where(c_hi > 0, c_hi, 1.0))
+    converged = (hi - lo <= tol) | (jnp.abs(s) <= tol * (jnp.abs(ends[0]) + jnp.abs(ends[1])))
+    stalled = (k >= 3) & (hi - lo > 0.5 * widths[1])
+    proposal = jnp.where((c > 0) & usable(newton), newton,
+                         jnp.where((c_lo > 0) & (c_hi > 0) & usable(model), model, 0.5 * (lo + hi)))
+    proposal = jnp.where(converged & (k >= 2), t, jnp.where(stalled, 0.5 * (lo + hi), proposal))
+    in_bracket = (c > 0) & (newton >= lo - tol) & (newton <= hi + tol)
+    widths = jnp.stack([hi - lo, widths[0]])
+    # The last evaluation: the Newton step, or an end when φ is monotone.
+    final = jnp.where(in_bracket, jnp.clip(newton, 0.0, 1.0), t)
+    final = jnp.where(ends[0] >= 0, 0.0, jnp.where(ends[1] <= 0, 1.0, final))
+    t_next = jnp.where(k == 0, 1.0, jnp.where(k == last - 1, final, proposal))
+    return (jnp.where(k == last, t, t_next), lo, s_lo, c_lo, hi, s_hi, c_hi, widths, ends, inner)
 
-  # Start at the secant root of the end slopes.
-  t0 = jnp.clip(s_lo / jnp.where(s_hi > s_lo, s_lo - s_hi, -1.0), 0.0, 1.0)
-  t, lo, hi = jax.lax.fori_loop(0, iterations, body, (t0, zero, one))
-  _, s, c = slope(t)
-  newton = t - s / jnp.where(c > 0, c, 1.0)
-  t = jnp.where((c > 0) & (newton >= lo) & (newton <= hi), newton, t)
-  t = jnp.where(s_lo >= 0, 0.0, jnp.where(s_hi <= 0, 1.0, t))
-  point = origin + t * direction
-  return point, _inner(m, point)
+  inner0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: _inner(m, origin)))
+  state = (zero, zero, zero, zero, zero + 1.0, zero, zero, jnp.ones(2, dtype), jnp.zeros(2, dtype),
+           inner0)
+  t, *_, inner = jax.lax.fori_loop(0, last + 1, body, state)
+  return t, origin + t * direction, inner
+
+
+def _pick(flag, a, b):
+  return jax.tree.map(lambda x, y: jnp.where(flag, x, y), a, b)
 
 
 @functools.partial(jax.jit, static_argnames="iterations")
-def _solve(problem: StepProblem, iterations: int = 8) -> StepPlan:
+def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   dtype = jnp.result_type(problem.xi0)
   # Work relative to the stance point: smaller numbers, less float32 rounding.
   origin = problem.stance
   corners = polygon.fill_masked(problem.corners, problem.corner_mask) - origin
   xi0 = problem.xi0 - origin
   m = _reduce(problem._replace(xi0=xi0, stance=jnp.zeros_like(origin)))
-  search = jax.vmap(lambda o, v: _line_search(m, o, v, iterations))
+  search = functools.partial(_line_search, m, iterations=iterations)
 
-  # Candidates: the interior minimiser (V separates by axis, so one search
-  # along each axis of the polygon's bounding box) and the minimiser on every
-  # edge. The optimum is the cheapest feasible one.
+  # The interior candidate: V separates by axis, so one search along each
+  # axis of the polygon's bounding box gives its minimiser there, and the
+  # x-half of the first search's `_Inner` with the y-half of the second's is
+  # the `_Inner` at the combined point.
   lo, hi = jnp.min(corners, axis=0), jnp.max(corners, axis=0)
-  axes = jnp.diag(hi - lo)
-  along_axes, _ = search(jnp.stack([lo, lo]), axes)
-  interior = jnp.stack([along_axes[0, 0], along_axes[1, 1]])
-  edges = jnp.roll(corners, -1, axis=0) - corners
-  on_edges, edge_inner = search(corners, edges)
+  _, along_axes, axis_inner = jax.vmap(search)(jnp.stack([lo, lo]), jnp.diag(hi - lo))
+  interior = jnp.diagonal(along_axes)
+  at_interior = jax.tree.map(jnp.diagonal, axis_inner)
   inside = polygon.signed_distance(interior, corners) <= 0
-  at_interior = _inner(m, interior)
-  points = jnp.concatenate([interior[None], on_edges])
-  inners = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), at_interior, edge_inner)
-  costs = inners.cost.at[0].set(jnp.where(inside, inners.cost[0], jnp.inf))
-  best = jnp.argmin(costs)
-  p, inner = points[best], jax.tree.map(lambda x: x[best], inners)
+
+  # Otherwise the optimum lies on the boundary, on the chain of edges that
+  # face the interior candidate, and V restricted to that chain is unimodal.
+  # Walk it from the edge of the interior candidate's projection in V's local
+  # metric: a minimiser at an edge's end points on to the neighbouring edge.
+  # Zero-length (padding) edges come last, so the walk runs modulo the others.
+  n = corners.shape[0]
+  edges = jnp.roll(corners, -1, axis=0) - corners
+  real = jnp.sum(jnp.sum(edges**2, axis=-1) > 0)
+  metric = jnp.maximum(at_interior.curv, 1e-9 * (4.0 * m.Q + m.C * m.A**2) + 1e-30)
+  edge = polygon.nearest_edge(interior, corners, metric)
+
+  def walk(state, _):
+    edge, best_p, best = state
+    t, p, inner = search(corners[edge], edges[edge])
+    better = jnp.sum(inner.cost) < jnp.sum(best.cost)
+    step = jnp.where(t >= 1, 1, jnp.where(t <= 0, -1, 0))
+    return ((edge + step) % real, jnp.where(better, p, best_p), _pick(better, inner, best)), None
+
+  none = _pick(inside, at_interior, jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), at_interior))
+  (_, p, inner), _ = jax.lax.scan(walk, (edge, interior, none), None, length=min(n, _WALK))
+  p = jnp.where(inside, interior, p)
+  inner = _pick(inside, at_interior, inner)
+  cost = jnp.sum(inner.cost)
 
   a = jnp.exp(problem.omega * problem.swing_time)
   cmp0 = p + inner.d
@@ -292,14 +334,14 @@ def _solve(problem: StepProblem, iterations: int = 8) -> StepPlan:
       cmpf=inner.e - cmp0 + origin,
       footstep=inner.e + origin,
       xi_f=a * (xi0 - cmp0) + cmp0 + origin,
-      cost=inner.cost,
+      cost=cost,
       gap=gap,
-      converged=gap <= jnp.sqrt(jnp.finfo(dtype).eps) * (inner.cost + scale),
+      converged=gap <= jnp.finfo(dtype).eps ** (2 / 3) * (cost + scale),
       beta=polygon.cop_weights(p, corners),
   )
 
 
-def solve_step(problem: StepProblem, iterations: int = 8) -> StepPlan:
+def solve_step(problem: StepProblem, iterations: int = 10) -> StepPlan:
   """Solves Eq. 11–14 for one problem (see the module docstring).
 
   Concrete inputs are checked first (`check_problem`); under `jit` or `vmap`

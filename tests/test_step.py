@@ -97,12 +97,12 @@ def test_float32_paper_weights_within_1e4m():
   np.testing.assert_allclose(np.asarray(plan.footstep), refs, atol=1e-4, rtol=0)
 
 
-@pytest.mark.xfail(strict=True, reason="float32 loses the footstep on ill-conditioned random "
-                   "problems (weights 1e-3..10, e^{ωT} up to 25); see issue 2 notes")
 def test_float32_random_within_1e4m():
   _, refs = _random_set()
   _, plan = _plans(jnp.float32)
-  np.testing.assert_allclose(plan.footstep, np.stack([r["footstep"] for r in refs]), atol=1e-4)
+  assert plan.footstep.dtype == np.float32
+  np.testing.assert_allclose(plan.footstep, np.stack([r["footstep"] for r in refs]), atol=1e-4,
+                             rtol=0)
 
 
 def test_paper_planning_example():
