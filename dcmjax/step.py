@@ -166,10 +166,8 @@ def _inner(m: _Reduced, p) -> _Inner:
 
   For fixed (p, d) the best e is the clamp of e* = α + C δ/(Q + C), a convex
   combination of α and β, δ = β − α = a(ξ0 − p) − (a − 1) d. What is left is
-  a convex, piecewise-quadratic function of d with at most three pieces (e
-  free, at e_lo, at e_hi). Its minimum over the d box is the best of five
-  feasible candidates: each piece's stationary point and the two breakpoints,
-  all clamped to the box.
+  a convex, piecewise-quadratic function J(d) with at most three pieces (e
+  free, at e_lo, at e_hi), minimised exactly below.
   """
   Q, R, C, a, A, W = m.Q, m.R, m.C, m.a, m.A, m.W
   u = m.xi0 - p
@@ -178,26 +176,33 @@ def _inner(m: _Reduced, p) -> _Inner:
   slope = 1.0 - share * (a - 1.0)                     # de*/dd
   e_star0 = 2.0 * p + share * a * u                   # e* at d = 0
 
-  def e_of(d):
-    return jnp.clip(e_star0 + slope * d, m.e_lo, m.e_hi)
-
   def clamped_e_min(e_b):  # the stationary d of the piece with e fixed at e_b
     m1, m3 = e_b - 2.0 * p, a * u + 2.0 * p - e_b
     return _safe_div(Q * m1 - C * A * m3, Q + R + C * A**2)
 
-  breaks = [_safe_div(e_b - e_star0, jnp.where(slope != 0, slope, 1.0)) for e_b in (m.e_lo, m.e_hi)]
+  # J(d) is convex; its slope J'(d) = 2(−Q r1 + R d + A C r3) at the two
+  # breakpoints (where e is exactly at a bound) tells the piece holding the
+  # unconstrained minimiser, whose stationary point is then exact. Clamping
+  # to the d box keeps it exact, J being convex in d.
+  rising = slope > 0
+  flat = slope == 0
+  first_e, second_e = jnp.where(rising, m.e_lo, m.e_hi), jnp.where(rising, m.e_hi, m.e_lo)
+  inv = 1.0 / jnp.where(flat, 1.0, slope)
+  first, second = (first_e - e_star0) * inv, (second_e - e_star0) * inv
+
+  def dslope(d, e):
+    r1, r3 = e - d - 2.0 * p, a * (u - d) + 2.0 * (p + d) - e
+    return -Q * r1 + R * d + A * C * r3
+
   free = _safe_div(W * (a - 1.0) * a * u, W * (a - 1.0) ** 2 + R)
-  candidates = [free, clamped_e_min(m.e_lo), clamped_e_min(m.e_hi)] + breaks
-  best, best_d = None, None
-  for d in candidates:
-    d = jnp.clip(d, m.d_lo, m.d_hi)
-    cost = m.cost(p, d, e_of(d))
-    if best is None:
-      best, best_d = cost, d
-    else:
-      better = cost < best
-      best, best_d = jnp.where(better, cost, best), jnp.where(better, d, best_d)
-  d = best_d
+  left = (dslope(first, first_e) >= 0) & ~flat
+  right = (dslope(second, second_e) <= 0) & ~flat
+  middle = jnp.clip(free, first, second)  # the breakpoint itself if the piece is empty
+  d = jnp.where(left, clamped_e_min(first_e), jnp.where(right, clamped_e_min(second_e), middle))
+  # With de*/dd = 0, e* is a constant and the piece is fixed by where it lies.
+  d = jnp.where(flat & (e_star0 < m.e_lo), clamped_e_min(m.e_lo),
+                jnp.where(flat & (e_star0 > m.e_hi), clamped_e_min(m.e_hi), d))
+  d = jnp.clip(d, m.d_lo, m.d_hi)
   e_star = e_star0 + slope * d
   e = jnp.clip(e_star, m.e_lo, m.e_hi)
   e_free = (e_star > m.e_lo) & (e_star < m.e_hi)
@@ -256,7 +261,7 @@ def _line_search(m: _Reduced, origin, direction, iterations):
     on_lo = (c_lo == c_hi) | (s_lo + c_lo * (kink - lo) >= 0)
     model = jnp.where(on_lo, lo - s_lo / jnp.where(c_lo > 0, c_lo, 1.0),
                       hi - s_hi / jnp.where(c_hi > 0, c_hi, 1.0))
-    converged = (hi - lo <= tol) | (jnp.abs(s) <= tol * (jnp.abs(ends[0]) + jnp.abs(ends[1])))
+    converged = (hi - lo <= tol) | ((c > 0) & (jnp.abs(newton - t) <= tol)) | (s == 0)
     stalled = (k >= 3) & (hi - lo > 0.5 * widths[1])
     proposal = jnp.where((c > 0) & usable(newton), newton,
                          jnp.where((c_lo > 0) & (c_hi > 0) & usable(model), model, 0.5 * (lo + hi)))

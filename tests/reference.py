@@ -4,15 +4,15 @@ import numpy as np
 import quadprog
 
 
-def solve_quadprog(xi0, omega, swing_time, stance, corners, cmp_offset_max, step_min,
-                   step_max, Q, R, C):
+def quadprog_matrices(xi0, omega, swing_time, stance, corners, cmp_offset_max, step_min,
+                      step_max, Q, R, C):
   """Eq. 11–14 in the variables x = (r_cop,0, r_cmp,0, r_cmp,f), 6 in all.
 
   Unlike dcmjax, the CoP is kept in the polygon by its N half-planes and the
-  footstep rule enters the step box directly. Returns a dict of the plan.
+  footstep rule enters the step box directly. Returns (G, g, Cm, lo, A, b, w):
+  quadprog minimises ½xᵀGx − gᵀx s.t. Cmᵀx ≥ lo, and J = Σ w (A x + b)².
   """
   a = np.exp(omega * swing_time)
-  # Residuals as rows over x, per axis k: r = A x + b.
   rows, offs, weights = [], [], []
   for k in range(2):
     cop, cmp0, cmpf = np.zeros(6), np.zeros(6), np.zeros(6)
@@ -22,31 +22,37 @@ def solve_quadprog(xi0, omega, swing_time, stance, corners, cmp_offset_max, step
     weights += [Q[k], R[k], C[k]]
   A, b, w = np.array(rows), np.array(offs), np.array(weights)
   G = 2 * A.T @ (w[:, None] * A)
-  g = -2 * A.T @ (w * b)            # quadprog maximises g.x - ½ x'Gx
+  g = -2 * A.T @ (w * b)
   cons, lo = [], []
   n = len(corners)
   for i in range(n):
     q, r = corners[i], corners[(i + 1) % n]
     e = r - q
     row = np.zeros(6)
-    row[0], row[1] = -e[1], e[0]     # cross(e, cop - q) >= 0
+    row[0], row[1] = -e[1], e[0]     # cross(e, cop − q) ≥ 0
     cons.append(row)
     lo.append(-e[1] * q[0] + e[0] * q[1])
   for k in range(2):
     row = np.zeros(6)
-    row[2 + k], row[k] = 1, -1       # cmp0 - cop in [-m, m]
+    row[2 + k], row[k] = 1, -1       # cmp0 − cop in [−m, m]
     cons += [row, -row]
     lo += [-cmp_offset_max[k], -cmp_offset_max[k]]
     row = np.zeros(6)
-    row[4 + k], row[2 + k] = 1, 1    # footstep - stance = cmpf + cmp0 - 2 stance
+    row[4 + k], row[2 + k] = 1, 1    # footstep − stance = cmpf + cmp0 − 2 stance
     cons += [row, -row]
     lo += [step_min[k] + 2 * stance[k], -(step_max[k] + 2 * stance[k])]
-  Cm, lo = np.array(cons).T, np.array(lo)
+  return G, g, np.array(cons).T, np.array(lo), A, b, w
+
+
+def solve_quadprog(**problem):
+  """The plan of one problem (the fields of StepProblem, numpy) by quadprog, as a dict."""
+  G, g, Cm, lo, A, b, w = quadprog_matrices(**problem)
   x = quadprog.solve_qp(G, g, Cm, lo)[0]
   cop, cmp0, cmpf = x[:2], x[2:4], x[4:]
   r = A @ x + b
-  return dict(cop=cop, cmp0=cmp0, cmpf=cmpf, footstep=cmpf + cmp0 - stance,
-              xi_f=a * (xi0 - cmp0) + cmp0, cost=float(w @ r**2),
+  a = np.exp(problem["omega"] * problem["swing_time"])
+  return dict(cop=cop, cmp0=cmp0, cmpf=cmpf, footstep=cmpf + cmp0 - problem["stance"],
+              xi_f=a * (problem["xi0"] - cmp0) + cmp0, cost=float(w @ r**2),
               violation=float(np.max(np.maximum(lo - Cm.T @ x, 0.0))))
 
 

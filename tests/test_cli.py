@@ -20,9 +20,10 @@ def test_plan_step_writes_plan_and_figure(tmp_path, capsys):
     saved = json.load(f)
   stance = np.array([0.0, -0.076])
   corners = np.array([[-0.1, -0.126], [0.1, -0.126], [0.1, -0.026], [-0.1, -0.026]])
-  ref = solve_quadprog(np.array([0.15, 0.0]), np.sqrt(9.81 / 0.94), 0.5, stance, corners,
-                       np.full(2, 0.05), np.full(2, -1.0), np.full(2, 1.0), np.full(2, 1e-3),
-                       np.array([5.0, 0.3]), np.full(2, 0.1))
+  ref = solve_quadprog(xi0=np.array([0.15, 0.0]), omega=np.sqrt(9.81 / 0.94), swing_time=0.5,
+                       stance=stance, corners=corners, cmp_offset_max=np.full(2, 0.05),
+                       step_min=np.full(2, -1.0), step_max=np.full(2, 1.0), Q=np.full(2, 1e-3),
+                       R=np.array([5.0, 0.3]), C=np.full(2, 0.1))
   np.testing.assert_allclose(saved["plan"]["footstep"], ref["footstep"], atol=1e-6)
   png = (tmp_path / "plan.png").read_bytes()
   assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20000
