@@ -57,7 +57,7 @@ def test_time_varying_dcm_dynamics_eq2():
   x = lambda t: jnp.array([0.1 * jnp.sin(2 * t), 0.05 * t**2, 0.9 + 0.02 * jnp.cos(t)])
   omega = lambda t: 3.2 + 0.3 * jnp.sin(1.5 * t)
   t = 0.7
-  xd, xdd = jax.jacfwd(x)(t), jax.jacfwd(jax.jacfwd(x))(t)
+  xdd = jax.jacfwd(jax.jacfwd(x))(t)
   w, wd = omega(t), jax.grad(omega)(t)
   vrp = x(t) - xdd / (w**2 - wd)
   xi = lambda s: dcm.dcm(x(s), jax.jacfwd(x)(s), omega(s))

@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from dcmjax import dcm, tracking
 from dcmjax.tracking import DCMRef
