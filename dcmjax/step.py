@@ -301,9 +301,11 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   # x-half of the first search's `_Inner` with the y-half of the second's is
   # the `_Inner` at the combined point.
   lo, hi = jnp.min(corners, axis=0), jnp.max(corners, axis=0)
-  _, along_axes, axis_inner = jax.vmap(search)(jnp.stack([lo, lo]), jnp.diag(hi - lo))
-  interior = jnp.diagonal(along_axes)
-  at_interior = jax.tree.map(jnp.diagonal, axis_inner)
+  # (Separate searches, here and in the walk below: vmapping or scanning over
+  # lines gives XLA:CPU a layout that runs several times slower.)
+  searches = [search(lo, jnp.diag(hi - lo)[k]) for k in range(2)]
+  interior = jnp.stack([searches[k][1][k] for k in range(2)])
+  at_interior = jax.tree.map(lambda x, y: jnp.stack([x[0], y[1]]), searches[0][2], searches[1][2])
   inside = polygon.signed_distance(interior, corners) <= 0
 
   # Otherwise the optimum lies on the boundary, on the chain of edges that
@@ -317,15 +319,18 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   metric = jnp.maximum(at_interior.curv, 1e-9 * (4.0 * m.Q + m.C * m.A**2) + 1e-30)
   edge = polygon.nearest_edge(interior, corners, metric)
 
-  def walk(state, _):
+  def walk(state):
     edge, best_p, best = state
     t, p, inner = search(corners[edge], edges[edge])
     better = jnp.sum(inner.cost) < jnp.sum(best.cost)
     step = jnp.where(t >= 1, 1, jnp.where(t <= 0, -1, 0))
-    return ((edge + step) % real, jnp.where(better, p, best_p), _pick(better, inner, best)), None
+    return (edge + step) % real, jnp.where(better, p, best_p), _pick(better, inner, best)
 
   start = _pick(inside, at_interior, jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), at_interior))
-  (_, p, inner), _ = jax.lax.scan(walk, (edge, interior, start), None, length=min(n, _WALK))
+  state = (edge, interior, start)
+  for _ in range(min(n, _WALK)):
+    state = walk(state)
+  _, p, inner = state
   p = jnp.where(inside, interior, p)
   inner = _pick(inside, at_interior, inner)
   cost = jnp.sum(inner.cost)
