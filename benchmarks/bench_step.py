@@ -177,7 +177,11 @@ def main():
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--quick", action="store_true", help="batches 1 and 100 only")
   parser.add_argument("--no-qpax", action="store_true")
+  parser.add_argument("--no-async-dispatch", action="store_true",
+                      help="jax_cpu_enable_async_dispatch=False: lower latency for small calls")
   args = parser.parse_args()
+  if args.no_async_dispatch:
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
   batches = [1, 100] if args.quick else sorted(args.batches)
   n_ref = min(args.ref, max(batches)) if args.quick else args.ref
 
