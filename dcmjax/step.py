@@ -137,10 +137,6 @@ class _Reduced(NamedTuple):
     total = self.Q + self.C
     return self.Q * self.C / jnp.where(total > 0, total, 1.0)
 
-  def cost(self, p, d, e):
-    return self.Q * (e - d - 2.0 * p) ** 2 + self.R * d**2 + self.C * (
-        self.a * (self.xi0 - p - d) + 2.0 * (p + d) - e) ** 2
-
 
 class _Inner(NamedTuple):
   d: jax.Array     # (2,)

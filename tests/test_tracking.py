@@ -138,3 +138,12 @@ def test_gradient_of_closed_loop_wrt_gains():
   h = 1e-6
   fd = [(loss(k.at[i].add(h)) - loss(k.at[i].add(-h))) / (2 * h) for i in range(3)]
   np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-12)
+
+
+def test_paper_gains():
+  # Sec. V-A: k_ξ 2 (7.5 in z), k_Ξ 0.75, deadband 3, 5, 20 N, k_d 0.7 in z.
+  gains, dob = tracking.paper_pi_gains(F64), tracking.paper_dob_params(F64)
+  np.testing.assert_array_equal(gains.k_xi, [2.0, 2.0, 7.5])
+  np.testing.assert_array_equal(gains.k_int, [0.75] * 3)
+  np.testing.assert_array_equal(dob.deadband, [3.0, 5.0, 20.0])
+  assert float(dob.k_d[2]) == 0.7
