@@ -219,8 +219,11 @@ def _inner(m: _Reduced, p) -> _Inner:
   return _Inner(d, e, Q * r1**2 + R * d**2 + C * r3**2, grad, curv)
 
 
-def _line_search(m: _Reduced, origin, direction, iterations):
+def _line_search(m: _Reduced, origin, direction, iterations, per_axis=False):
   """Minimises φ(t) = V(origin + t·direction) over t ∈ [0, 1], exactly.
+
+  With `per_axis`, t is (2,) and each axis is its own search of V_k, V being
+  separable: both run on the same `_inner` calls, for the price of one.
 
   φ is convex, C¹ and piecewise quadratic, so its slope φ' is monotone and
   piecewise linear. After the two ends, a bracketed root search on φ' takes
@@ -234,16 +237,18 @@ def _line_search(m: _Reduced, origin, direction, iterations):
   Returns (t, the point, its `_Inner`).
   """
   dtype = origin.dtype
-  zero = jnp.zeros((), dtype)
+  zero = jnp.zeros((2,) if per_axis else (), dtype)
   last = iterations + 3
   tol = 64 * jnp.finfo(dtype).eps  # in t, which spans [0, 1]
 
   def body(k, state):
-    t, lo, s_lo, c_lo, hi, s_hi, c_hi, widths, ends, _ = state
+    t, lo, s_lo, c_lo, hi, s_hi, c_hi, width, width_before, s_0, s_1, _ = state
     inner = _inner(m, origin + t * direction)
-    s, c = inner.grad @ direction, inner.curv @ direction**2
+    s, c = inner.grad * direction, inner.curv * direction**2
+    if not per_axis:
+      s, c = jnp.sum(s), jnp.sum(c)
     # k = 0 evaluates t = 0 and k = 1 t = 1; they start the bracket.
-    ends = jnp.where(k == 0, ends.at[0].set(s), jnp.where(k == 1, ends.at[1].set(s), ends))
+    s_0, s_1 = jnp.where(k == 0, s, s_0), jnp.where(k == 1, s, s_1)
     left = jnp.where(k == 0, True, jnp.where(k == 1, False, s < 0))
     lo, s_lo, c_lo = jnp.where(left, t, lo), jnp.where(left, s, s_lo), jnp.where(left, c, c_lo)
     hi, s_hi, c_hi = jnp.where(left, hi, t), jnp.where(left, s_hi, s), jnp.where(left, c_hi, c)
@@ -259,20 +264,21 @@ def _line_search(m: _Reduced, origin, direction, iterations):
     model = jnp.where(on_lo, lo - s_lo / jnp.where(c_lo > 0, c_lo, 1.0),
                       hi - s_hi / jnp.where(c_hi > 0, c_hi, 1.0))
     converged = (hi - lo <= tol) | ((c > 0) & (jnp.abs(newton - t) <= tol)) | (s == 0)
-    stalled = (k >= 3) & (hi - lo > 0.5 * widths[1])
+    stalled = (k >= 3) & (hi - lo > 0.5 * width_before)
     proposal = jnp.where((c > 0) & usable(newton), newton,
                          jnp.where((c_lo > 0) & (c_hi > 0) & usable(model), model, 0.5 * (lo + hi)))
     proposal = jnp.where(converged & (k >= 2), t, jnp.where(stalled, 0.5 * (lo + hi), proposal))
     in_bracket = (c > 0) & (newton >= lo - tol) & (newton <= hi + tol)
-    widths = jnp.stack([hi - lo, widths[0]])
+    width, width_before = hi - lo, width
     # The last evaluation: the Newton step, or an end when φ is monotone.
     final = jnp.where(in_bracket, jnp.clip(newton, 0.0, 1.0), t)
-    final = jnp.where(ends[0] >= 0, 0.0, jnp.where(ends[1] <= 0, 1.0, final))
+    final = jnp.where(s_0 >= 0, 0.0, jnp.where(s_1 <= 0, 1.0, final))
     t_next = jnp.where(k == 0, 1.0, jnp.where(k == last - 1, final, proposal))
-    return (jnp.where(k == last, t, t_next), lo, s_lo, c_lo, hi, s_hi, c_hi, widths, ends, inner)
+    return (jnp.where(k == last, t, t_next), lo, s_lo, c_lo, hi, s_hi, c_hi, width, width_before,
+            s_0, s_1, inner)
 
   inner0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: _inner(m, origin)))
-  state = (zero, zero, zero, zero, zero + 1.0, zero, zero, jnp.ones(2, dtype), jnp.zeros(2, dtype),
+  state = (zero, zero, zero, zero, zero + 1.0, zero, zero, zero + 1.0, zero + 1.0, zero, zero,
            inner0)
   t, *_, inner = jax.lax.fori_loop(0, last + 1, body, state)
   return t, origin + t * direction, inner
@@ -292,16 +298,10 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   m = _reduce(problem._replace(xi0=xi0, stance=jnp.zeros_like(origin)))
   search = functools.partial(_line_search, m, iterations=iterations)
 
-  # The interior candidate: V separates by axis, so one search along each
-  # axis of the polygon's bounding box gives its minimiser there, and the
-  # x-half of the first search's `_Inner` with the y-half of the second's is
-  # the `_Inner` at the combined point.
+  # The interior candidate: V separates by axis, so a per-axis search over
+  # the polygon's bounding box gives its minimiser there.
   lo, hi = jnp.min(corners, axis=0), jnp.max(corners, axis=0)
-  # (Separate searches, here and in the walk below: vmapping or scanning over
-  # lines gives XLA:CPU a layout that runs several times slower.)
-  searches = [search(lo, jnp.diag(hi - lo)[k]) for k in range(2)]
-  interior = jnp.stack([searches[k][1][k] for k in range(2)])
-  at_interior = jax.tree.map(lambda x, y: jnp.stack([x[0], y[1]]), searches[0][2], searches[1][2])
+  _, interior, at_interior = search(lo, hi - lo, per_axis=True)
   inside = polygon.signed_distance(interior, corners) <= 0
 
   # Otherwise the optimum lies on the boundary, on the chain of edges that
