@@ -50,6 +50,7 @@ def run(config: PlanConfig, out_dir: str | None):
   plan = solve_step(problem)
   height = config.xi0[2]
   timing = trajectory.StepTiming(config.swing, config.double_support, config.final_double_support)
+  # The paper gives ξ0 only: the CoM starts there, at rest.
   traj = trajectory.plan_trajectory(plan, jnp.asarray(config.xi0), jnp.asarray(config.xi0),
                                     problem.omega, problem.stance, height, timing)
   total = sum(timing) + 0.5

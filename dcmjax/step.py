@@ -173,8 +173,11 @@ def _inner(m: _Reduced, p) -> _Inner:
   slope = 1.0 - share * (a - 1.0)                     # de*/dd
   e_star0 = 2.0 * p + share * a * u                   # e* at d = 0
 
+  def residuals(d, e):  # r1 and r3
+    return e - d - 2.0 * p, a * (u - d) + 2.0 * (p + d) - e
+
   def clamped_e_min(e_b):  # the stationary d of the piece with e fixed at e_b
-    m1, m3 = e_b - 2.0 * p, a * u + 2.0 * p - e_b
+    m1, m3 = residuals(0.0, e_b)
     return _safe_div(Q * m1 - C * A * m3, Q + R + C * A**2)
 
   # J(d) is convex; its slope J'(d) = 2(−Q r1 + R d + A C r3) at the two
@@ -188,7 +191,7 @@ def _inner(m: _Reduced, p) -> _Inner:
   first, second = (first_e - e_star0) * inv, (second_e - e_star0) * inv
 
   def dslope(d, e):
-    r1, r3 = e - d - 2.0 * p, a * (u - d) + 2.0 * (p + d) - e
+    r1, r3 = residuals(d, e)
     return -Q * r1 + R * d + A * C * r3
 
   free = _safe_div(W * (a - 1.0) * a * u, W * (a - 1.0) ** 2 + R)
@@ -206,8 +209,9 @@ def _inner(m: _Reduced, p) -> _Inner:
   d_free = (d > m.d_lo) & (d < m.d_hi)
   # Residuals r1, r3; with e free they are shares of δ, free of cancellation.
   delta = a * u - (a - 1.0) * d
-  r1 = jnp.where(e_free, share * delta, e - d - 2.0 * p)
-  r3 = jnp.where(e_free, _safe_div(Q, total) * delta, a * (u - d) + 2.0 * (p + d) - e)
+  r1_clamped, r3_clamped = residuals(d, e)
+  r1 = jnp.where(e_free, share * delta, r1_clamped)
+  r3 = jnp.where(e_free, _safe_div(Q, total) * delta, r3_clamped)
   grad = 2.0 * (-2.0 * Q * r1 + A * C * r3)            # Danskin
   # V'' on the current piece, each form a ratio of sums of squares.
   curv = jnp.where(
@@ -322,8 +326,7 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
     step = jnp.where(t >= 1, 1, jnp.where(t <= 0, -1, 0))
     return (edge + step) % real, jnp.where(better, p, best_p), _pick(better, inner, best)
 
-  start = _pick(inside, at_interior, jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), at_interior))
-  state = (edge, interior, start)
+  state = (edge, interior, jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), at_interior))
   for _ in range(min(n, _WALK)):
     state = walk(state)
   _, p, inner = state
@@ -331,7 +334,6 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   inner = _pick(inside, at_interior, inner)
   cost = jnp.sum(inner.cost)
 
-  a = jnp.exp(problem.omega * problem.swing_time)
   cmp0 = p + inner.d
   gap = jnp.maximum(jnp.max((p - corners) @ inner.grad), 0.0)
   scale = jnp.sum(m.Q + m.R + m.C) * jnp.max(hi - lo) ** 2
@@ -340,7 +342,7 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
       cmp0=cmp0 + origin,
       cmpf=inner.e - cmp0 + origin,
       footstep=inner.e + origin,
-      xi_f=a * (xi0 - cmp0) + cmp0 + origin,
+      xi_f=m.a * (xi0 - cmp0) + cmp0 + origin,
       cost=cost,
       gap=gap,
       converged=gap <= jnp.finfo(dtype).eps ** (2 / 3) * (cost + scale),

@@ -188,10 +188,6 @@ def test_cost_matches_eq12_at_the_plan():
 # Bad input -----------------------------------------------------------------------------
 
 
-def _valid():
-  return _gradient_problem()
-
-
 @pytest.mark.parametrize("change, field", [
     (dict(omega=0.0), "omega"),
     (dict(omega=-1.0), "omega"),
@@ -214,21 +210,21 @@ def _valid():
 ])
 def test_bad_input_names_the_problem(change, field):
   with pytest.raises(ValueError, match=field):
-    solve_step(_valid()._replace(**change))
+    solve_step(_gradient_problem()._replace(**change))
 
 
 def test_bad_mask_and_type():
   corners, mask = polygon.pad_corners([polygon.rectangle((0, -0.076), 0.2, 0.1)], n=6)
   with pytest.raises(ValueError, match="corner_mask"):
-    solve_step(_valid()._replace(corners=corners[0], corner_mask=mask[0][:4]))
+    solve_step(_gradient_problem()._replace(corners=corners[0], corner_mask=mask[0][:4]))
   with pytest.raises(ValueError, match="StepProblem"):
     solve_step({"xi0": 1})
   with pytest.raises(ValueError, match="xi0"):
-    solve_step(_valid()._replace(xi0="a"))
+    solve_step(_gradient_problem()._replace(xi0="a"))
 
 
 def test_padded_polygon_gives_the_same_plan():
-  problem = _valid()
+  problem = _gradient_problem()
   corners, mask = polygon.pad_corners([np.asarray(problem.corners)], n=8)
   padded = solve_step(problem._replace(corners=corners[0], corner_mask=mask[0]))
   plain = solve_step(problem)
@@ -237,7 +233,7 @@ def test_padded_polygon_gives_the_same_plan():
 
 def test_no_nan_under_jit_on_edge_cases():
   # Zero weights, zero CMP box, a point step box, ξ0 on a corner.
-  problem = _valid()._replace(Q=np.zeros(2), cmp_offset_max=np.zeros(2), step_min=np.zeros(2),
+  problem = _gradient_problem()._replace(Q=np.zeros(2), cmp_offset_max=np.zeros(2), step_min=np.zeros(2),
                               step_max=np.zeros(2), xi0=np.array([0.1, -0.126]))
   plan = jax.jit(solve_step)(check_problem(problem))
   assert all(np.all(np.isfinite(np.asarray(x))) for x in plan)
