@@ -115,7 +115,9 @@ class _Reduced(NamedTuple):
 
   Fields are (2,) arrays over x, y; a = e^{ωT} is a scalar. Everything below
   is written so that float32 loses no digits to cancellation: the weights are
-  badly scaled (1e-3..10 times a² up to ~600) in practice.
+  badly scaled (1e-3..10 times a² up to ~600) in practice. The fields after
+  the box bounds depend on the weights and a only, so `_reduce` computes them
+  once for all of a solve's `_inner` calls.
   """
   Q: jax.Array
   R: jax.Array
@@ -126,16 +128,15 @@ class _Reduced(NamedTuple):
   d_hi: jax.Array
   e_lo: jax.Array
   e_hi: jax.Array
-
-  @property
-  def A(self):
-    return 2.0 - self.a
-
-  @property
-  def W(self):
-    """QC/(Q + C): the weight of δ = β − α once e is free."""
-    total = self.Q + self.C
-    return self.Q * self.C / jnp.where(total > 0, total, 1.0)
+  share: jax.Array     # C/(Q + C): e* = α + share·δ, δ = β − α
+  q_share: jax.Array   # Q/(Q + C), not 1 − share: that would cancel
+  slope: jax.Array     # de*/dd = 1 − share·(a − 1)
+  first_e: jax.Array   # the e bound e* meets first as d grows
+  second_e: jax.Array
+  inv_slope: jax.Array
+  free_gain: jax.Array  # the free piece's stationary d per unit of a(ξ0 − p)
+  inv_fixed: jax.Array  # 1/(Q + R + C A²), A = 2 − a: the pieces with e at a bound
+  curv: jax.Array      # (4, 2) V'' for (e, d) free/free, free/bound, bound/free, bound/bound
 
 
 class _Inner(NamedTuple):
@@ -146,16 +147,34 @@ class _Inner(NamedTuple):
   curv: jax.Array  # (2,) d²V/dp² on the current piece
 
 
-def _reduce(problem: StepProblem) -> _Reduced:
-  a = jnp.exp(problem.omega * problem.swing_time)
-  twice = 2.0 * problem.stance
-  return _Reduced(problem.Q, problem.R, problem.C, a, problem.xi0,
-                  -problem.cmp_offset_max, problem.cmp_offset_max,
-                  problem.step_min + twice, problem.step_max + twice)
-
-
 def _safe_div(num, den):
   return num / jnp.where(den > 0, den, 1.0)
+
+
+def _reduce(problem: StepProblem) -> _Reduced:
+  Q, R, C = problem.Q, problem.R, problem.C
+  a = jnp.exp(problem.omega * problem.swing_time)
+  A = 2.0 - a
+  twice = 2.0 * problem.stance
+  e_lo, e_hi = problem.step_min + twice, problem.step_max + twice
+  share = _safe_div(C, Q + C)
+  slope = 1.0 - share * (a - 1.0)
+  rising = slope > 0
+  W = _safe_div(Q * C, Q + C)  # the weight of δ once e is free
+  free_den = W * (a - 1.0) ** 2 + R
+  # Each V'' is a ratio of sums of squares, free of cancellation.
+  curv = jnp.stack([
+      2.0 * a**2 * _safe_div(W * R, free_den),
+      2.0 * W * a**2 * jnp.ones_like(R),
+      2.0 * _safe_div(4.0 * Q * R + (Q + R) * C * A**2, Q + R + C * A**2),
+      2.0 * (4.0 * Q + C * A**2)])
+  return _Reduced(
+      Q, R, C, a, problem.xi0, -problem.cmp_offset_max, problem.cmp_offset_max, e_lo, e_hi,
+      share=share, q_share=_safe_div(Q, Q + C), slope=slope,
+      first_e=jnp.where(rising, e_lo, e_hi), second_e=jnp.where(rising, e_hi, e_lo),
+      inv_slope=1.0 / jnp.where(slope == 0, 1.0, slope),
+      free_gain=_safe_div(W * (a - 1.0), free_den),
+      inv_fixed=_safe_div(1.0, Q + R + C * A**2), curv=curv)
 
 
 def _inner(m: _Reduced, p) -> _Inner:
@@ -166,60 +185,51 @@ def _inner(m: _Reduced, p) -> _Inner:
   a convex, piecewise-quadratic function J(d) with at most three pieces (e
   free, at e_lo, at e_hi), minimised exactly below.
   """
-  Q, R, C, a, A, W = m.Q, m.R, m.C, m.a, m.A, m.W
+  Q, R, C, a = m.Q, m.R, m.C, m.a
+  A = 2.0 - a
   u = m.xi0 - p
-  total = Q + C
-  share = _safe_div(C, total)
-  slope = 1.0 - share * (a - 1.0)                     # de*/dd
-  e_star0 = 2.0 * p + share * a * u                   # e* at d = 0
+  e_star0 = 2.0 * p + m.share * a * u                 # e* at d = 0
 
   def residuals(d, e):  # r1 and r3
     return e - d - 2.0 * p, a * (u - d) + 2.0 * (p + d) - e
 
   def clamped_e_min(e_b):  # the stationary d of the piece with e fixed at e_b
     m1, m3 = residuals(0.0, e_b)
-    return _safe_div(Q * m1 - C * A * m3, Q + R + C * A**2)
+    return (Q * m1 - C * A * m3) * m.inv_fixed
 
   # J(d) is convex; its slope J'(d) = 2(−Q r1 + R d + A C r3) at the two
   # breakpoints (where e is exactly at a bound) tells the piece holding the
   # unconstrained minimiser, whose stationary point is then exact. Clamping
   # to the d box keeps it exact, J being convex in d.
-  rising = slope > 0
-  flat = slope == 0
-  first_e, second_e = jnp.where(rising, m.e_lo, m.e_hi), jnp.where(rising, m.e_hi, m.e_lo)
-  inv = 1.0 / jnp.where(flat, 1.0, slope)
-  first, second = (first_e - e_star0) * inv, (second_e - e_star0) * inv
+  flat = m.slope == 0
+  first, second = (m.first_e - e_star0) * m.inv_slope, (m.second_e - e_star0) * m.inv_slope
 
   def dslope(d, e):
     r1, r3 = residuals(d, e)
     return -Q * r1 + R * d + A * C * r3
 
-  free = _safe_div(W * (a - 1.0) * a * u, W * (a - 1.0) ** 2 + R)
-  left = (dslope(first, first_e) >= 0) & ~flat
-  right = (dslope(second, second_e) <= 0) & ~flat
+  free = m.free_gain * a * u
+  left = (dslope(first, m.first_e) >= 0) & ~flat
+  right = (dslope(second, m.second_e) <= 0) & ~flat
   middle = jnp.clip(free, first, second)  # the breakpoint itself if the piece is empty
-  d = jnp.where(left, clamped_e_min(first_e), jnp.where(right, clamped_e_min(second_e), middle))
+  d = jnp.where(left, clamped_e_min(m.first_e),
+                jnp.where(right, clamped_e_min(m.second_e), middle))
   # With de*/dd = 0, e* is a constant and the piece is fixed by where it lies.
   d = jnp.where(flat & (e_star0 < m.e_lo), clamped_e_min(m.e_lo),
                 jnp.where(flat & (e_star0 > m.e_hi), clamped_e_min(m.e_hi), d))
   d = jnp.clip(d, m.d_lo, m.d_hi)
-  e_star = e_star0 + slope * d
+  e_star = e_star0 + m.slope * d
   e = jnp.clip(e_star, m.e_lo, m.e_hi)
   e_free = (e_star > m.e_lo) & (e_star < m.e_hi)
   d_free = (d > m.d_lo) & (d < m.d_hi)
   # Residuals r1, r3; with e free they are shares of δ, free of cancellation.
   delta = a * u - (a - 1.0) * d
   r1_clamped, r3_clamped = residuals(d, e)
-  r1 = jnp.where(e_free, share * delta, r1_clamped)
-  r3 = jnp.where(e_free, _safe_div(Q, total) * delta, r3_clamped)
+  r1 = jnp.where(e_free, m.share * delta, r1_clamped)
+  r3 = jnp.where(e_free, m.q_share * delta, r3_clamped)
   grad = 2.0 * (-2.0 * Q * r1 + A * C * r3)            # Danskin
-  # V'' on the current piece, each form a ratio of sums of squares.
-  curv = jnp.where(
-      e_free,
-      jnp.where(d_free, 2.0 * a**2 * _safe_div(W * R, W * (a - 1.0) ** 2 + R), 2.0 * W * a**2),
-      jnp.where(d_free,
-                2.0 * _safe_div(4.0 * Q * R + (Q + R) * C * A**2, Q + R + C * A**2),
-                2.0 * (4.0 * Q + C * A**2)))
+  curv = jnp.where(e_free, jnp.where(d_free, m.curv[0], m.curv[1]),
+                   jnp.where(d_free, m.curv[2], m.curv[3]))
   return _Inner(d, e, Q * r1**2 + R * d**2 + C * r3**2, grad, curv)
 
 
@@ -306,7 +316,6 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   # the polygon's bounding box gives its minimiser there.
   lo, hi = jnp.min(corners, axis=0), jnp.max(corners, axis=0)
   _, interior, at_interior = search(lo, hi - lo, per_axis=True)
-  inside = polygon.signed_distance(interior, corners) <= 0
 
   # Otherwise the optimum lies on the boundary, on the chain of edges that
   # face the interior candidate, and V restricted to that chain is unimodal.
@@ -316,7 +325,7 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   n = corners.shape[0]
   edges = jnp.roll(corners, -1, axis=0) - corners
   real = jnp.sum(jnp.sum(edges**2, axis=-1) > 0)
-  metric = jnp.maximum(at_interior.curv, 1e-9 * (4.0 * m.Q + m.C * m.A**2) + 1e-30)
+  metric = jnp.maximum(at_interior.curv, 1e-9 * m.curv[3] + 1e-30)
   edge = polygon.nearest_edge(interior, corners, metric)
 
   def walk(state):
@@ -330,6 +339,7 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   for _ in range(min(n, _WALK)):
     state = walk(state)
   _, p, inner = state
+  inside = polygon.signed_distance(interior, corners) <= 0
   p = jnp.where(inside, interior, p)
   inner = _pick(inside, at_interior, inner)
   cost = jnp.sum(inner.cost)
