@@ -97,6 +97,28 @@ def cop_weights(point, corners):
   return beta.at[0].add(lam[0]).at[k + 1].add(lam[1]).at[k + 2].add(lam[2])
 
 
+def sweep(corners, shift):
+  """conv(P ∪ (P + shift)) = P ⊕ [0, shift] for a convex polygon P, as (2N, 2) corners.
+
+  The double-support polygon of two feet that are translates of one shape.
+  Walking P counter-clockwise, each corner is emitted twice: as itself, or
+  shifted where both its edges face `shift`, and once of each at the two
+  corners where the facing changes (these pairs are the hull's edges along
+  `shift`). The result has repeated and collinear corners, which every
+  function here accepts; shift = 0 gives P with each corner doubled.
+
+  Args:
+    corners: (N, 2) counter-clockwise convex polygon, m.
+    shift: (2,) m.
+  """
+  start, edge = _edges(corners)
+  facing = (edge[:, 1] * shift[0] - edge[:, 0] * shift[1]) > 0  # outward normal · shift
+  before = jnp.roll(facing, 1)
+  first = jnp.where(before[:, None], start + shift, start)
+  second = jnp.where(facing[:, None], start + shift, start)
+  return jnp.stack([first, second], axis=1).reshape(-1, 2)
+
+
 def rectangle(center, length, width, dtype=np.float64):
   """Counter-clockwise corners of an axis-aligned foot, long side along x, m."""
   cx, cy = center

@@ -1,0 +1,257 @@
+"""Closed-loop push-recovery rollouts: plant + controller, with each rollout's outcome.
+
+Two ways to run the same controller functions (`dcmjax.controller`):
+
+- `rollout(env, params, scenarios, ...)`: a whole batch, jitted. Each control
+  step runs `prepare` for every scenario, solves the step QPs only for those
+  that asked (gathered `group` at a time: a step starts in a handful of the
+  thousands of control steps of a rollout), then `finish` and the plant step.
+  Every scenario's result is the same whatever else is in its batch.
+- `ClosedLoop(env, params)`: `reset(key, scenario) -> State` and
+  `step(state) -> State` for one scenario, pure and vmappable, with the QPs
+  under `lax.cond` (under `vmap` both branches run: use `rollout` for batches).
+
+Outcome (`Outcome`), per rollout:
+  recovered: the CoM and the DCM at rest (speed < `rest_speed`) inside the
+    final support polygon, both feet down, at the end of the horizon;
+  otherwise `reason` (`REASONS`): the state went non-finite, the DCM got
+    `fall_distance` outside the support polygon (diverged), a step was
+    needed and neither QP converged (no_plan), or more than `max_steps`
+    (step_limit), or it was still moving at the end (not_at_rest).
+  A rollout that falls is frozen at its last finite state, so nothing
+  non-finite reaches the outcome or a map.
+"""
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dcmjax import controller, dcm, polygon, step
+from envs import lip
+
+REASONS = ("recovered", "nan", "diverged", "no_plan", "step_limit", "not_at_rest")
+RECOVERED, NAN, DIVERGED, NO_PLAN, STEP_LIMIT, NOT_AT_REST = range(len(REASONS))
+
+
+class Limits(NamedTuple):
+  """Outcome thresholds."""
+  fall_distance: float = 1.0  # m, DCM outside the support polygon: a fall
+  rest_speed: float = 0.05    # m/s, CoM speed at rest
+
+
+class Monitor(NamedTuple):
+  fell: jax.Array        # () bool
+  reason: jax.Array      # () int32
+  fall_time: jax.Array   # () s (inf: did not fall)
+  peak_error: jax.Array  # () max |ξ_r − ξ| over x-y, m
+  rest_since: jax.Array  # () s, start of the current stretch at rest (inf: moving)
+
+
+class Outcome(NamedTuple):
+  recovered: jax.Array   # () bool
+  reason: jax.Array      # () int32, index into REASONS
+  fall_time: jax.Array   # () s, inf when it did not fall
+  time_to_rest: jax.Array  # () s, inf when not at rest at the end
+  peak_dcm_error: jax.Array  # () m
+  steps: jax.Array       # () int32
+  step_foot: jax.Array   # (S,) int32 swing foot (0 right, 1 left, −1 none)
+  step_pos: jax.Array    # (S, 2) landing point, m
+  step_time: jax.Array   # (S,) heel-strike time, s
+
+
+def _monitor_init(dtype):
+  inf = jnp.asarray(jnp.inf, dtype)
+  return Monitor(jnp.asarray(False), jnp.asarray(RECOVERED, jnp.int32), inf,
+                 jnp.zeros((), dtype), inf)
+
+
+def _at_rest(plant, obs, limits):
+  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
+  support = lip.support_polygon(plant.foot, obs.feet, obs.contact)
+  return ((jnp.linalg.norm(obs.com_vel[:2]) < limits.rest_speed)
+          & (polygon.signed_distance(xi[:2], support) <= 0)
+          & (polygon.signed_distance(obs.com[:2], support) <= 0)
+          & obs.contact[0] & obs.contact[1])
+
+
+def _advance(plant, limits, max_steps, carry, new, request):
+  """Checks the new state for a fall and freezes a fallen rollout; returns the carry."""
+  env_state, ctrl_state, mon = carry
+  new_env, new_ctrl = new
+  obs = new_env.obs
+  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
+  finite = jnp.all(jnp.isfinite(obs.com)) & jnp.all(jnp.isfinite(obs.com_vel))
+  support = lip.support_polygon(plant.foot, obs.feet, obs.contact)
+  outside = polygon.signed_distance(xi[:2], support)
+  limit = request & (ctrl_state.steps >= max_steps)
+  reason = jnp.where(~finite, NAN, jnp.where(
+      new_ctrl.no_plan & ~ctrl_state.no_plan, NO_PLAN, jnp.where(
+          limit, STEP_LIMIT, jnp.where(outside > limits.fall_distance, DIVERGED, RECOVERED))))
+  falls = ~mon.fell & (reason != RECOVERED)
+  keep = mon.fell | falls
+  error = jnp.where(finite, jnp.linalg.norm(new_ctrl.xi_ref[:2] - xi[:2]), 0.0)
+  rest = _at_rest(plant, obs, limits)
+  mon = Monitor(
+      fell=keep, reason=jnp.where(falls, reason, mon.reason),
+      fall_time=jnp.where(falls, obs.t, mon.fall_time),
+      peak_error=jnp.where(keep, mon.peak_error, jnp.maximum(mon.peak_error, error)),
+      rest_since=jnp.where(keep, mon.rest_since, jnp.where(
+          rest, jnp.minimum(mon.rest_since, obs.t), jnp.inf)))
+  pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
+  return pick(env_state, new_env), pick(ctrl_state, new_ctrl), mon
+
+
+def _outcome(ctrl_state, mon) -> Outcome:
+  at_rest = ~mon.fell & jnp.isfinite(mon.rest_since)
+  return Outcome(
+      recovered=at_rest, reason=jnp.where(mon.fell | at_rest, mon.reason, NOT_AT_REST),
+      fall_time=mon.fall_time, time_to_rest=jnp.where(at_rest, mon.rest_since, jnp.inf),
+      peak_dcm_error=mon.peak_error, steps=ctrl_state.steps, step_foot=ctrl_state.step_foot,
+      step_pos=ctrl_state.step_pos, step_time=ctrl_state.step_time)
+
+
+def _solve_requested(request, problems: step.StepProblem, group: int) -> step.StepPlan:
+  """The plans of the scenarios that asked, `group` at a time; zeros elsewhere."""
+  n = request.shape[0]
+  solve = jax.vmap(jax.vmap(step._solve))
+  shapes = jax.eval_shape(solve, jax.tree.map(lambda x: x[:1], problems))
+  zeros = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), shapes)
+
+  def body(carry):
+    remaining, plans = carry
+    idx = jnp.nonzero(remaining, size=group, fill_value=n)[0]
+    sub = solve(jax.tree.map(lambda x: x.at[idx].get(mode="clip"), problems))
+    plans = jax.tree.map(lambda p, s: p.at[idx].set(s, mode="drop"), plans, sub)
+    return remaining.at[idx].set(False, mode="drop"), plans
+
+  return jax.lax.while_loop(lambda c: jnp.any(c[0]), body, (request, zeros))[1]
+
+
+class Record(NamedTuple):
+  """Per control step of a recorded rollout (each with a leading time axis)."""
+  t: jax.Array
+  com: jax.Array        # (3,)
+  com_vel: jax.Array    # (3,)
+  xi: jax.Array         # (3,) DCM estimate
+  xi_ref: jax.Array     # (3,) DCM setpoint
+  vrp: jax.Array        # (2,) commanded VRP (x-y)
+  cop: jax.Array        # (2,) realised CoP
+  cmp: jax.Array        # (2,) realised CMP
+  disturbance: jax.Array  # (3,) DOB estimate l̇_d, N
+  push: jax.Array       # (3,) applied force, N
+  feet: jax.Array       # (2, 2)
+  contact: jax.Array    # (2,)
+
+
+def _record(plant, env_state, ctrl_state, command):
+  obs = env_state.obs
+  return Record(obs.t, obs.com, obs.com_vel, dcm.dcm(obs.com, obs.com_vel, plant.omega),
+                ctrl_state.xi_ref, command.cmp, env_state.metrics["cop"],
+                env_state.metrics["cmp"], ctrl_state.tracker.dob.filtered,
+                env_state.metrics["push"], obs.feet, obs.contact)
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record"))
+def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record):
+  env = lip.LipEnv(plant)
+  env_state = jax.vmap(env.reset)(keys, scenarios)
+  ctrl_state = jax.vmap(controller.init, (None, None, 0, 0, 0, None))(
+      plant, params, env_state.obs, scenarios.step_now, scenarios.stance, max_steps)
+  mon = jax.tree.map(lambda x: jnp.broadcast_to(x, keys.shape), _monitor_init(plant.mass.dtype))
+
+  def body(carry, _):
+    env_state, ctrl_state, mon = carry
+    obs = env_state.obs
+    request, problems = jax.vmap(controller.prepare, (None, None, 0, 0))(
+        plant, params, ctrl_state, obs)
+    plans = _solve_requested(request, problems, group)
+    new_ctrl, command = jax.vmap(controller.finish, (None, None, 0, 0, 0, 0, None))(
+        plant, params, ctrl_state, obs, request, plans, max_steps)
+    new_env = jax.vmap(env.step)(env_state, command)
+    carry = jax.vmap(_advance, (None, None, None, 0, 0, 0))(
+        plant, limits, max_steps, carry, (new_env, new_ctrl), request)
+    out = jax.vmap(_record, (None, 0, 0, 0))(plant, carry[0], carry[1], command) if record else None
+    return carry, out
+
+  (env_state, ctrl_state, mon), trace = jax.lax.scan(body, (env_state, ctrl_state, mon), None,
+                                                     length=steps)
+  outcome = jax.vmap(_outcome)(ctrl_state, mon)
+  if record:
+    trace = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trace)
+  return outcome, trace
+
+
+def rollout(plant: lip.LipParams, params: controller.ControllerParams, scenarios: lip.Scenario,
+            horizon: float, keys=None, limits: Limits = Limits(), max_steps: int = 2,
+            group: int | None = None, record: bool = False):
+  """Runs a batch of closed-loop rollouts for `horizon` seconds.
+
+  Args:
+    plant: `envs.lip.LipParams`, shared by the batch.
+    params: `ControllerParams`, shared by the batch.
+    scenarios: a `Scenario` with a leading batch axis B.
+    horizon: s; runs round(horizon / dt) control steps.
+    keys: (B,) PRNG keys for the measurement noise (default: keys 0..B−1).
+    max_steps: static, the most steps a rollout may take.
+    group: static, QPs solved at once (default: B/16, at least 8).
+    record: static; also return a `Record` with a (B, steps) leading shape.
+
+  Returns:
+    (Outcome with leading axis B, Record or None).
+  """
+  batch = scenarios.feet.shape[0]
+  if batch == 0:
+    raise ValueError("scenarios: the batch is empty")
+  if not horizon > 0:
+    raise ValueError(f"horizon: must be > 0, got {horizon}")
+  if max_steps < 1:
+    raise ValueError(f"max_steps: must be ≥ 1, got {max_steps}")
+  steps = int(round(float(horizon) / float(plant.dt)))
+  if keys is None:
+    keys = jax.vmap(jax.random.key)(jnp.arange(batch))
+  group = max(8, batch // 16) if group is None else int(group)
+  group = min(group, batch)
+  return _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record)
+
+
+class ClosedLoopState(NamedTuple):
+  env: lip.State
+  controller: controller.ControllerState
+  monitor: Monitor
+
+
+class ClosedLoop(NamedTuple):
+  """Plant + controller as one environment: `reset(key, scenario)`, `step(state)`.
+
+  Pure and vmappable; `outcome(state)` reads the result so far. The same
+  functions as `rollout`, with each QP pair under `lax.cond`.
+  """
+  plant: lip.LipParams
+  params: controller.ControllerParams
+  limits: Limits = Limits()
+  max_steps: int = 2
+
+  def reset(self, key, scenario: lip.Scenario) -> ClosedLoopState:
+    env_state = lip.LipEnv(self.plant).reset(key, scenario)
+    ctrl = controller.init(self.plant, self.params, env_state.obs, scenario.step_now,
+                           scenario.stance, self.max_steps)
+    return ClosedLoopState(env_state, ctrl, _monitor_init(self.plant.mass.dtype))
+
+  def step(self, state: ClosedLoopState) -> ClosedLoopState:
+    plant, params = self.plant, self.params
+    obs = state.env.obs
+    request, problems = controller.prepare(plant, params, state.controller, obs)
+    solve = jax.vmap(step._solve)
+    plans = jax.lax.cond(request, solve,
+                         lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(solve, p)),
+                         problems)
+    new_ctrl, command = controller.finish(plant, params, state.controller, obs, request, plans,
+                                          self.max_steps)
+    new_env = lip.LipEnv(plant).step(state.env, command)
+    return ClosedLoopState(*_advance(plant, self.limits, self.max_steps, tuple(state),
+                                     (new_env, new_ctrl), request))
+
+  def outcome(self, state: ClosedLoopState) -> Outcome:
+    return _outcome(state.controller, state.monitor)
