@@ -18,10 +18,12 @@ With a = e^{ωT}, ξ(T) = a ξ0 − (a − 1) r̄, r̄ the e^{ω(T−t)}-weighte
 r over the swing: any point of S1. Hence
 
     C0 = S1                                  (held without a step),
-    C1 = ((a − 1) S1 ⊕ S2) / a = (1 − 1/a) S1 ⊕ S2 / a.
+    C1 = ((a − 1) S1 ⊕ S2) / a = S1 ⊕ conv({0} ∪ Δ) / a,
 
-S1 ⊆ S2 gives C0 ⊆ C1. For a point foot, B = 0 and a disk of radius ℓ as step
-set, C1 is the disk of radius ℓ e^{−ωT} (Koolen's d1).
+the last form because (a − 1) S1 ⊕ S1 = a S1 for a convex S1; so C0 ⊆ C1.
+C1 shrinks as T grows, so it is also the region for landing at any time ≥ T.
+For a point foot, B = 0 and a disk of radius ℓ as step set, C1 is the disk of
+radius ℓ e^{−ωT} (Koolen's d1).
 
 Pure numpy, float64. Polygons are (N, 2) counter-clockwise corners, world
 frame, m; times s, ω 1/s, angles rad (world frame, 0 = +x).
@@ -187,10 +189,7 @@ def _relative_regions(corners, stance, cmp_offset_max, step_min, step_max, omega
   (lx, ly), (hx, hy) = step_min, step_max
   reach = convex_hull(np.array([[0.0, 0.0], [lx, ly], [hx, ly], [hx, hy], [lx, hy]]))
   s1 = minkowski_sum(corners - stance, box)
-  s2 = minkowski_sum(s1, reach)
-  share = math.exp(-omega * swing_time)  # 1/a; −expm1 keeps 1 − 1/a exact for small ωT
-  c1 = minkowski_sum(-math.expm1(-omega * swing_time) * s1, share * s2)
-  return s1, c1
+  return s1, minkowski_sum(s1, math.exp(-omega * swing_time) * reach)
 
 
 def capture_regions(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_time):

@@ -5,16 +5,16 @@ velocity, the feet, contact flags, measured l̇, time) and returns a command
 (`envs.lip.Command`: CoP, CMP, contact, footstep). The reduced-order model and
 the humanoid run the same functions.
 
-One control step is split in two so that a batch can solve the step QP only
-where it is needed (`dcmjax.rollout`):
+One control step (`control`) is three functions, so that a batch can solve
+the step QPs only where they are needed (`dcmjax.rollout`):
 
-  `prepare`: is a step needed now? — the DCM is outside the support polygon by
-      more than `trigger_margin` (paper: 1.5 cm) in double support, or the
-      scenario starts with a step — and the two QPs (Eq. 11–14), one with each
-      foot as the stance foot;
-  `finish`: with the two plans (solved only where `prepare` asked), take the
-      cheaper converged one, plan its DCM trajectory (Sec. IV-C), and track
-      the reference with the DOB-augmented PI law (Eq. 5–9).
+  `needs_step`: the DCM is outside the support polygon by more than
+      `trigger_margin` (paper: 1.5 cm) in double support, or the scenario
+      starts with a step;
+  `begin_step`: the two QPs (Eq. 11–14), one with each foot as the stance
+      foot, solved in one batch; the cheaper converged plan and its DCM
+      trajectory (Sec. IV-C);
+  `finish`: track the reference with the DOB-augmented PI law (Eq. 5–9).
 
 The reference is, standing, the centre of the support polygon at rest and,
 after a step, the step's trajectory: swing on the stance foot, heel strike at
@@ -87,10 +87,11 @@ class ControllerState(NamedTuple):
   traj: trajectory.Trajectory
   footstep: jax.Array   # (2,) the current step's landing point, m
   steps: jax.Array      # () int32, steps started
-  pending: jax.Array    # () bool: a step must start at the next `prepare` ...
+  pending: jax.Array    # () bool: a step must start at the next control step ...
   forced: jax.Array     # () int32: ... on this stance foot (−1: either)
   no_plan: jax.Array    # () bool: a step was needed and neither QP converged
-  step_foot: jax.Array  # (S,) int32 swing foot of step k (−1: none)
+  over_limit: jax.Array  # () bool: a step was needed after max_steps
+  step_foot: jax.Array  # (S,) int32 swing foot of step k (−1: none); S = max_steps
   step_pos: jax.Array   # (S, 2) its landing point, m
   step_time: jax.Array  # (S,) its heel-strike time, s
   xi_ref: jax.Array     # (3,) the last DCM reference, m
@@ -98,22 +99,25 @@ class ControllerState(NamedTuple):
 
 def init(plant: LipParams, params: ControllerParams, obs: Observation, step_now, stance,
          max_steps: int) -> ControllerState:
+  """The state at t = 0; with `step_now` a step on `stance` starts at the first control step."""
   dtype = obs.com.dtype
   # A placeholder trajectory (unused until a step starts): a plan at the CoM.
   still = step.StepPlan(*[obs.com[:2]] * 5, *[jnp.zeros((), dtype)] * 2, jnp.asarray(False),
                         jnp.zeros(plant.foot.shape[0], dtype))
   traj = trajectory.plan_trajectory(still, obs.com, obs.com, plant.omega, obs.com[:2],
                                     plant.height, params.timing)
+  no = jnp.asarray(False)
   return ControllerState(
-      tracking.init_tracker(dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32),
-      jnp.zeros((), dtype), traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
-      jnp.asarray(step_now), jnp.where(step_now, stance, -1).astype(jnp.int32),
-      jnp.asarray(False), jnp.full((max_steps,), -1, jnp.int32),
-      jnp.zeros((max_steps, 2), dtype), jnp.zeros((max_steps,), dtype), obs.com)
+      tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype), traj,
+      jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32), jnp.asarray(step_now),
+      jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
+      jnp.full((max_steps,), -1, jnp.int32), jnp.zeros((max_steps, 2), dtype),
+      jnp.zeros((max_steps,), dtype), obs.com)
 
 
-def _problems(plant: LipParams, params: ControllerParams, obs: Observation, xi) -> step.StepProblem:
-  """The two QPs, stance = right then left, as a StepProblem with a leading axis of 2."""
+def problems(plant: LipParams, params: ControllerParams, obs: Observation) -> step.StepProblem:
+  """The two step QPs, stance = right then left, as a StepProblem with a leading axis of 2."""
+  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
   mirror = jnp.array([1.0, -1.0], xi.dtype)
   lo = jnp.stack([params.step_min, jnp.minimum(params.step_min * mirror, params.step_max * mirror)])
   hi = jnp.stack([params.step_max, jnp.maximum(params.step_min * mirror, params.step_max * mirror)])
@@ -125,59 +129,59 @@ def _problems(plant: LipParams, params: ControllerParams, obs: Observation, xi) 
       Q=two(params.Q), R=two(params.R), C=two(params.C))
 
 
-def prepare(plant: LipParams, params: ControllerParams, state: ControllerState,
-            obs: Observation):
-  """Returns (request, problems): whether a step starts now, and its two QPs."""
+def needs_step(plant: LipParams, params: ControllerParams, state: ControllerState,
+               obs: Observation):
+  """() bool: a step starts now (the trigger, in double support, or a pending step)."""
   xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
   support = support_polygon(plant.foot, obs.feet, obs.contact)
   double = obs.contact[0] & obs.contact[1]
   outside = polygon.signed_distance(xi[:2], support) > params.trigger_margin
-  request = state.pending | (double & outside)
-  return request, _problems(plant, params, obs, xi)
+  return state.pending | (double & outside)
+
+
+def begin_step(plant: LipParams, params: ControllerParams, state: ControllerState,
+               obs: Observation) -> ControllerState:
+  """Starts a step: both QPs, the cheaper converged plan, its trajectory.
+
+  Only called where `needs_step`; with no converged plan it sets `no_plan`,
+  past max_steps `over_limit`, and the state goes on as before.
+  """
+  plans = jax.vmap(step._solve)(problems(plant, params, obs))
+  allowed = plans.converged & jnp.isfinite(plans.cost) & (
+      (state.forced < 0) | (jnp.arange(2) == state.forced))
+  stance = jnp.argmin(jnp.where(allowed, plans.cost, jnp.inf)).astype(jnp.int32)
+  feasible = jnp.any(allowed)
+  max_steps = state.step_foot.shape[0]
+  start = feasible & (state.steps < max_steps)
+  plan = jax.tree.map(lambda x: x[stance], plans)
+  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
+  traj = trajectory.plan_trajectory(plan, xi, obs.com, plant.omega, obs.feet[stance],
+                                    plant.height, params.timing)
+  log = (jnp.arange(max_steps) == state.steps) & start
+  pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(start, a, b), new, old)
+  return state._replace(
+      stepping=state.stepping | start, stance=pick(stance, state.stance),
+      start=pick(obs.t, state.start), traj=pick(traj, state.traj),
+      footstep=pick(plan.footstep, state.footstep), steps=state.steps + start.astype(jnp.int32),
+      pending=jnp.asarray(False), forced=jnp.asarray(-1, jnp.int32),
+      no_plan=state.no_plan | ~feasible,
+      over_limit=state.over_limit | (feasible & (state.steps >= max_steps)),
+      step_foot=jnp.where(log, 1 - stance, state.step_foot),
+      step_pos=jnp.where(log[:, None], plan.footstep, state.step_pos),
+      step_time=jnp.where(log, obs.t + params.timing.swing, state.step_time))
 
 
 def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
-           obs: Observation, request, plans: step.StepPlan, max_steps: int):
-  """Starts the chosen step where `request`, tracks the reference; returns (state, command).
-
-  `plans` holds the two QPs' plans (leading axis 2), meaningful only where `request`.
-  """
+           obs: Observation):
+  """Tracks the reference (Eq. 5–9); returns (state, command)."""
   omega = plant.omega
-  dtype = obs.com.dtype
-  # The step: the cheaper of the converged plans (the forced stance foot only, if any).
-  allowed = plans.converged & jnp.isfinite(plans.cost) & (
-      (state.forced < 0) | (jnp.arange(2) == state.forced))
-  cost = jnp.where(allowed, plans.cost, jnp.inf)
-  stance = jnp.argmin(cost).astype(jnp.int32)
-  feasible = jnp.any(allowed)
-  start = request & feasible & (state.steps < max_steps)
-  plan = jax.tree.map(lambda x: x[stance], plans)
-  xi = dcm.dcm(obs.com, obs.com_vel, omega)
-  new_traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[stance],
-                                        plant.height, params.timing)
-  k = jnp.minimum(state.steps, max_steps - 1)
-  t_land = obs.t + params.timing.swing
-  state = state._replace(
-      stepping=state.stepping | start,
-      stance=jnp.where(start, stance, state.stance),
-      start=jnp.where(start, obs.t, state.start),
-      traj=jax.tree.map(lambda a, b: jnp.where(start, a, b), new_traj, state.traj),
-      footstep=jnp.where(start, plan.footstep, state.footstep),
-      steps=state.steps + start.astype(jnp.int32),
-      pending=state.pending & ~request,
-      forced=jnp.where(request, -1, state.forced),
-      no_plan=state.no_plan | (request & ~feasible),
-      step_foot=state.step_foot.at[k].set(jnp.where(start, 1 - stance, state.step_foot[k])),
-      step_pos=state.step_pos.at[k].set(jnp.where(start, plan.footstep, state.step_pos[k])),
-      step_time=state.step_time.at[k].set(jnp.where(start, t_land, state.step_time[k])))
-
   # The reference: the step's trajectory, or rest at the support's centre.
   tau = obs.t - state.start
   sample = trajectory.sample(state.traj, tau)
   centre = jnp.concatenate([jnp.mean(obs.feet, axis=0), plant.height[None]])
   xi_ref = jnp.where(state.stepping, sample.xi, centre)
   xi_dot_ref = jnp.where(state.stepping, sample.xi_dot, 0.0)
-  ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, jnp.zeros((), dtype))
+  ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, jnp.zeros((), omega.dtype))
   out, tracker = tracking.track(params.gains, params.dob, state.tracker, obs.com, obs.com_vel,
                                 ref, plant.mass, obs.ldot, plant.dt)
   swinging = state.stepping & (tau < params.timing.swing)
@@ -187,5 +191,9 @@ def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
   return state._replace(tracker=tracker, xi_ref=xi_ref), command
 
 
-__all__ = ["ControllerParams", "ControllerState", "default_params", "check_params", "init",
-           "prepare", "finish", "RIGHT", "LEFT"]
+def control(plant: LipParams, params: ControllerParams, state: ControllerState,
+            obs: Observation):
+  """One whole control step for one robot (the step QPs under `lax.cond`)."""
+  state = jax.lax.cond(needs_step(plant, params, state, obs),
+                       lambda s: begin_step(plant, params, s, obs), lambda s: s, state)
+  return finish(plant, params, state, obs)

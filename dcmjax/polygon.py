@@ -76,6 +76,19 @@ def signed_distance(point, corners):
   return jnp.where(depth >= 0.0, -depth, outside)
 
 
+def edge_distance(point, corners):
+  """max over edges of the distance beyond the edge's line, m: ≤ 0 exactly when inside.
+
+  Outside it is a lower bound on the distance (exact where the nearest point
+  lies on an edge), and cheaper than `signed_distance`: no projection.
+  """
+  start, edge = _edges(corners)
+  length = jnp.sqrt(jnp.sum(edge * edge, axis=-1))
+  real = length > 0
+  line = -_cross(edge, point - start) / jnp.where(real, length, 1.0)
+  return jnp.max(jnp.where(real, line, -jnp.inf))
+
+
 def cop_weights(point, corners):
   """Weights β ≥ 0, Σβ = 1 with Σ β_i q_i = point, for a point in the polygon (Eq. 13).
 

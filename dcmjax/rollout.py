@@ -18,7 +18,8 @@ Outcome (`Outcome`), per rollout:
     `fall_distance` outside the support polygon (diverged), a step was
     needed and neither QP converged (no_plan), or more than `max_steps`
     (step_limit), or it was still moving at the end (not_at_rest).
-  A rollout that falls is frozen at its last finite state, so nothing
+  The distances to the support polygon are `polygon.edge_distance`. A
+  rollout that falls keeps its last observation from then on, so nothing
   non-finite reaches the outcome or a map.
 """
 
@@ -28,7 +29,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dcmjax import controller, dcm, polygon, step
+from dcmjax import controller, dcm, polygon
 from envs import lip
 
 REASONS = ("recovered", "nan", "diverged", "no_plan", "step_limit", "not_at_rest")
@@ -67,40 +68,30 @@ def _monitor_init(dtype):
                  jnp.zeros((), dtype), inf)
 
 
-def _at_rest(plant, obs, limits):
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
-  support = lip.support_polygon(plant.foot, obs.feet, obs.contact)
-  return ((jnp.linalg.norm(obs.com_vel[:2]) < limits.rest_speed)
-          & (polygon.signed_distance(xi[:2], support) <= 0)
-          & (polygon.signed_distance(obs.com[:2], support) <= 0)
-          & obs.contact[0] & obs.contact[1])
-
-
-def _advance(plant, limits, max_steps, carry, new, request):
-  """Checks the new state for a fall and freezes a fallen rollout; returns the carry."""
-  env_state, ctrl_state, mon = carry
-  new_env, new_ctrl = new
-  obs = new_env.obs
+def _check(plant, limits, ctrl_before, env_before, mon, ctrl, env):
+  """The monitor after one control step; a rollout that falls keeps its last observation."""
+  obs = env.obs
   xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
   finite = jnp.all(jnp.isfinite(obs.com)) & jnp.all(jnp.isfinite(obs.com_vel))
-  support = lip.support_polygon(plant.foot, obs.feet, obs.contact)
-  outside = polygon.signed_distance(xi[:2], support)
-  limit = request & (ctrl_state.steps >= max_steps)
+  support = env.info["support"]
+  beyond = polygon.edge_distance(xi[:2], support)
   reason = jnp.where(~finite, NAN, jnp.where(
-      new_ctrl.no_plan & ~ctrl_state.no_plan, NO_PLAN, jnp.where(
-          limit, STEP_LIMIT, jnp.where(outside > limits.fall_distance, DIVERGED, RECOVERED))))
+      ctrl.no_plan & ~ctrl_before.no_plan, NO_PLAN, jnp.where(
+          ctrl.over_limit & ~ctrl_before.over_limit, STEP_LIMIT,
+          jnp.where(beyond > limits.fall_distance, DIVERGED, RECOVERED))))
   falls = ~mon.fell & (reason != RECOVERED)
-  keep = mon.fell | falls
-  error = jnp.where(finite, jnp.linalg.norm(new_ctrl.xi_ref[:2] - xi[:2]), 0.0)
-  rest = _at_rest(plant, obs, limits)
+  fell = mon.fell | falls
+  error = jnp.where(finite, jnp.linalg.norm(ctrl.xi_ref[:2] - xi[:2]), 0.0)
+  rest = ((jnp.linalg.norm(obs.com_vel[:2]) < limits.rest_speed) & (beyond <= 0)
+          & (polygon.edge_distance(obs.com[:2], support) <= 0) & obs.contact[0] & obs.contact[1])
   mon = Monitor(
-      fell=keep, reason=jnp.where(falls, reason, mon.reason),
+      fell=fell, reason=jnp.where(falls, reason, mon.reason),
       fall_time=jnp.where(falls, obs.t, mon.fall_time),
-      peak_error=jnp.where(keep, mon.peak_error, jnp.maximum(mon.peak_error, error)),
-      rest_since=jnp.where(keep, mon.rest_since, jnp.where(
+      peak_error=jnp.where(fell, mon.peak_error, jnp.maximum(mon.peak_error, error)),
+      rest_since=jnp.where(fell, mon.rest_since, jnp.where(
           rest, jnp.minimum(mon.rest_since, obs.t), jnp.inf)))
-  pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(keep, x, y), a, b)
-  return pick(env_state, new_env), pick(ctrl_state, new_ctrl), mon
+  obs = jax.tree.map(lambda old, new: jnp.where(fell, old, new), env_before.obs, obs)
+  return env._replace(obs=obs), mon
 
 
 def _outcome(ctrl_state, mon) -> Outcome:
@@ -112,21 +103,19 @@ def _outcome(ctrl_state, mon) -> Outcome:
       step_pos=ctrl_state.step_pos, step_time=ctrl_state.step_time)
 
 
-def _solve_requested(request, problems: step.StepProblem, group: int) -> step.StepPlan:
-  """The plans of the scenarios that asked, `group` at a time; zeros elsewhere."""
+def _where_requested(fn, request, args, group: int):
+  """args[0] updated by fn(*args) in the rows where `request`, `group` rows at a time."""
   n = request.shape[0]
-  solve = jax.vmap(jax.vmap(step._solve))
-  shapes = jax.eval_shape(solve, jax.tree.map(lambda x: x[:1], problems))
-  zeros = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), shapes)
 
   def body(carry):
-    remaining, plans = carry
+    remaining, first = carry
     idx = jnp.nonzero(remaining, size=group, fill_value=n)[0]
-    sub = solve(jax.tree.map(lambda x: x.at[idx].get(mode="clip"), problems))
-    plans = jax.tree.map(lambda p, s: p.at[idx].set(s, mode="drop"), plans, sub)
-    return remaining.at[idx].set(False, mode="drop"), plans
+    rows = jax.tree.map(lambda x: x.at[idx].get(mode="clip"), (first,) + tuple(args[1:]))
+    new = fn(*rows)
+    first = jax.tree.map(lambda x, y: x.at[idx].set(y, mode="drop"), first, new)
+    return remaining.at[idx].set(False, mode="drop"), first
 
-  return jax.lax.while_loop(lambda c: jnp.any(c[0]), body, (request, zeros))[1]
+  return jax.lax.while_loop(lambda c: jnp.any(c[0]), body, (request, args[0]))[1]
 
 
 class Record(NamedTuple):
@@ -156,24 +145,24 @@ def _record(plant, env_state, ctrl_state, command):
 @functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record"))
 def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record):
   env = lip.LipEnv(plant)
+  batched = lambda fn, *axes: jax.vmap(fn, (None, None) + axes)
   env_state = jax.vmap(env.reset)(keys, scenarios)
-  ctrl_state = jax.vmap(controller.init, (None, None, 0, 0, 0, None))(
+  ctrl_state = batched(controller.init, 0, 0, 0, None)(
       plant, params, env_state.obs, scenarios.step_now, scenarios.stance, max_steps)
   mon = jax.tree.map(lambda x: jnp.broadcast_to(x, keys.shape), _monitor_init(plant.mass.dtype))
+  begin = functools.partial(batched(controller.begin_step, 0, 0), plant, params)
 
   def body(carry, _):
     env_state, ctrl_state, mon = carry
     obs = env_state.obs
-    request, problems = jax.vmap(controller.prepare, (None, None, 0, 0))(
-        plant, params, ctrl_state, obs)
-    plans = _solve_requested(request, problems, group)
-    new_ctrl, command = jax.vmap(controller.finish, (None, None, 0, 0, 0, 0, None))(
-        plant, params, ctrl_state, obs, request, plans, max_steps)
+    request = batched(controller.needs_step, 0, 0)(plant, params, ctrl_state, obs)
+    started = _where_requested(begin, request, (ctrl_state, obs), group)
+    new_ctrl, command = batched(controller.finish, 0, 0)(plant, params, started, obs)
     new_env = jax.vmap(env.step)(env_state, command)
-    carry = jax.vmap(_advance, (None, None, None, 0, 0, 0))(
-        plant, limits, max_steps, carry, (new_env, new_ctrl), request)
-    out = jax.vmap(_record, (None, 0, 0, 0))(plant, carry[0], carry[1], command) if record else None
-    return carry, out
+    new_env, mon = jax.vmap(_check, (None, None, 0, 0, 0, 0, 0))(
+        plant, limits, ctrl_state, env_state, mon, new_ctrl, new_env)
+    out = jax.vmap(_record, (None, 0, 0, 0))(plant, new_env, new_ctrl, command) if record else None
+    return (new_env, new_ctrl, mon), out
 
   (env_state, ctrl_state, mon), trace = jax.lax.scan(body, (env_state, ctrl_state, mon), None,
                                                      length=steps)
@@ -240,18 +229,11 @@ class ClosedLoop(NamedTuple):
     return ClosedLoopState(env_state, ctrl, _monitor_init(self.plant.mass.dtype))
 
   def step(self, state: ClosedLoopState) -> ClosedLoopState:
-    plant, params = self.plant, self.params
-    obs = state.env.obs
-    request, problems = controller.prepare(plant, params, state.controller, obs)
-    solve = jax.vmap(step._solve)
-    plans = jax.lax.cond(request, solve,
-                         lambda p: jax.tree.map(jnp.zeros_like, jax.eval_shape(solve, p)),
-                         problems)
-    new_ctrl, command = controller.finish(plant, params, state.controller, obs, request, plans,
-                                          self.max_steps)
-    new_env = lip.LipEnv(plant).step(state.env, command)
-    return ClosedLoopState(*_advance(plant, self.limits, self.max_steps, tuple(state),
-                                     (new_env, new_ctrl), request))
+    ctrl, command = controller.control(self.plant, self.params, state.controller, state.env.obs)
+    env = lip.LipEnv(self.plant).step(state.env, command)
+    env, mon = _check(self.plant, self.limits, state.controller, state.env, state.monitor,
+                      ctrl, env)
+    return ClosedLoopState(env, ctrl, mon)
 
   def outcome(self, state: ClosedLoopState) -> Outcome:
     return _outcome(state.controller, state.monitor)

@@ -172,6 +172,9 @@ def sample(traj: Trajectory, t) -> Sample:
   """
   t = jnp.asarray(t, traj.omega.dtype)
   k = jnp.clip(jnp.sum(t >= traj.start) - 1, 0, len(SEGMENTS) - 1)
-  seg = jax.tree.map(lambda x: x[k], traj._replace(omega=None))
+  # A one-hot sum rather than x[k]: elementwise, so it vectorises over a batch.
+  hot = jnp.arange(len(SEGMENTS)) == k
+  seg = jax.tree.map(lambda x: jnp.sum(jnp.where(hot.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0),
+                                       axis=0), traj._replace(omega=None))
   return _evaluate(seg.duration, seg.vrp_start, seg.vrp_end, seg.xi_end, seg.com_start,
                    traj.omega, t - seg.start)

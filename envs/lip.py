@@ -83,7 +83,7 @@ class LipParams(NamedTuple):
   dt: jax.Array              # () control period, s
   foot: jax.Array            # (N, 2) foot corners about the foot's reference point, CCW, m
   cmp_offset_max: jax.Array  # (2,) bound on |CMP − CoP| per axis, m
-  ldot_noise: jax.Array      # (3,) std of the l̇ measurement noise, N
+  ldot_noise: jax.Array | None  # (3,) std of the l̇ measurement noise, N; None: no noise
 
   @property
   def omega(self):
@@ -106,7 +106,8 @@ def default_params(dt=0.005, ldot_noise=0.0, foot_length=0.2, foot_width=0.1,
     raise ValueError(f"ldot_noise: must be ≥ 0, got {ldot_noise}")
   f = lambda x: jnp.asarray(x, dtype)
   return LipParams(f(mass), f(height), f(dt),
-                   f(polygon.rectangle((0.0, 0.0), foot_length, foot_width)), f(b), f(noise))
+                   f(polygon.rectangle((0.0, 0.0), foot_length, foot_width)), f(b),
+                   f(noise) if np.any(noise > 0) else None)
 
 
 class Scenario(NamedTuple):
@@ -193,11 +194,12 @@ class LipEnv(NamedTuple):
     cop, cmp = apply_limits(command.cop, command.cmp, support, p.cmp_offset_max)
     force = push_lib.force(state.push, obs.t)
     com, vel, ldot = lip_step(obs.com[:2], obs.com_vel[:2], cmp, force[:2], p.omega, p.mass, p.dt)
-    key, noise_key = jax.random.split(state.key)
-    noise = p.ldot_noise * jax.random.normal(noise_key, (3,), ldot.dtype)
     zero = jnp.zeros(1, com.dtype)
+    ldot, key = jnp.concatenate([ldot, zero]), state.key
+    if p.ldot_noise is not None:
+      key, noise_key = jax.random.split(key)
+      ldot = ldot + p.ldot_noise * jax.random.normal(noise_key, (3,), ldot.dtype)
     obs = Observation(obs.t + p.dt, jnp.concatenate([com, obs.com[2:]]),
-                      jnp.concatenate([vel, zero]), feet, command.contact,
-                      jnp.concatenate([ldot, zero]) + noise)
+                      jnp.concatenate([vel, zero]), feet, command.contact, ldot)
     return State(obs, state.push, key, {"cop": cop, "cmp": cmp, "push": force},
                  {"support": support})
