@@ -31,10 +31,13 @@ def _load_config(cls, path, overrides):
   unknown = sorted(set(values) - names)
   if unknown:
     raise ValueError(f"unknown config key(s) {unknown}; known: {sorted(names)}")
-  config = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+  tuples = lambda v: tuple(map(tuples, v)) if isinstance(v, (list, tuple)) else v
+  config = cls(**{k: tuples(v) if isinstance(v, list) else v for k, v in values.items()})
+  variable = getattr(cls, "VARIABLE_LENGTH", ())
   for field in dataclasses.fields(cls):
     value, default = getattr(config, field.name), field.default
-    if isinstance(default, tuple) and (not isinstance(value, tuple) or len(value) != len(default)):
+    if isinstance(default, tuple) and field.name not in variable and (
+        not isinstance(value, tuple) or len(value) != len(default)):
       raise ValueError(f"{field.name}: expected {len(default)} numbers, got {value!r}")
   return config
 
@@ -46,6 +49,20 @@ def _plan_step(args):
                                              "foot_width")}
   config = _load_config(plan_step.PlanConfig, args.config, overrides)
   plan_step.run(config, args.out)
+
+
+def _capture(args):
+  from dcmjax import capture
+  overrides = {"model": args.model, "space": args.space, "directions": args.directions,
+               "magnitude": args.magnitude, "offset": args.offset, "duration": args.duration,
+               "onset": args.onset, "horizon": args.horizon, "dt": args.dt,
+               "max_steps": args.max_steps, "chunk": args.chunk}
+  config = _load_config(capture.CaptureConfig, args.config, overrides)
+  result = capture.run(config, args.out, progress=not args.quiet)
+  out = args.out if args.out.endswith(".npz") else args.out + ".npz"
+  rate = float(result["recovered"].mean())
+  print(f"{config.space} space, {result['recovered'].size} rollouts: {100 * rate:.1f}% recovered; "
+        f"wrote {out} and {out[:-4]}.png")
 
 
 def build_parser():
@@ -73,6 +90,29 @@ def build_parser():
   p.add_argument("--config", help="JSON file overriding any PlanConfig key by name")
   p.add_argument("--out", default="plan-step", help="output folder (default ./plan-step)")
   p.set_defaults(func=_plan_step)
+
+  p = sub.add_parser("capture", help="a capture-region map (which pushes are survived)",
+                     description="Sweeps push direction x magnitude (push space) or initial "
+                     "DCM direction x offset (dcm space) through batched closed-loop rollouts; "
+                     "writes an .npz map and a polar PNG. Resumable: rerun the same command "
+                     "after an interruption.")
+  p.add_argument("--model", help="plant: lip (default)")
+  p.add_argument("--space", choices=("push", "dcm"), help="sweep space (default push)")
+  p.add_argument("--directions", type=int, help="number of directions over 360 deg (default 72)")
+  p.add_argument("--magnitude", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
+                 help="push magnitudes, N (default 0 400 41)")
+  p.add_argument("--offset", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
+                 help="initial DCM offsets, m (dcm space; default 0 0.4 41)")
+  p.add_argument("--duration", type=float, nargs="+", help="push durations, s (default 0.25)")
+  p.add_argument("--onset", type=float, nargs="+", help="push onsets, s (default 0.1)")
+  p.add_argument("--horizon", type=float, help="rollout length, s (default 5)")
+  p.add_argument("--dt", type=float, help="control period, s (default 0.005)")
+  p.add_argument("--max-steps", type=int, help="steps a rollout may take (default 2)")
+  p.add_argument("--chunk", type=int, help="scenarios per chunk (default: from memory)")
+  p.add_argument("--config", help="JSON file overriding any CaptureConfig key by name")
+  p.add_argument("--out", default="capture.npz", help="output .npz (default ./capture.npz)")
+  p.add_argument("--quiet", action="store_true", help="no progress bar")
+  p.set_defaults(func=_capture)
   return parser
 
 

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcmjax import dcm, polygon, step, tracking, trajectory
-from envs.lip import LEFT, RIGHT, Command, LipParams, Observation, support_polygon
+from envs.lip import LEFT, RIGHT, Command, LipParams, Observation, apply_limits, support_polygon
 
 
 class ControllerParams(NamedTuple):
@@ -47,16 +47,22 @@ class ControllerParams(NamedTuple):
   step_max: jax.Array        # (2,)
   trigger_margin: jax.Array  # () m
   timing: trajectory.StepTiming  # swing, double support, final double support, s
+  preview: jax.Array         # () share of the DOB's disturbance estimate the QP assumes lasts
+                             #   the swing: ξ0 + preview·l̇_d/(mω²) (0: the paper's QP)
+  plan_margin: jax.Array     # () m: the QP plans with the CMP box shrunk by this, leaving
+                             #   the tracking law that much authority (ours)
 
 
 def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
-  """The paper's gains and weights; step limits and the DOB cutoff are ours."""
+  """The paper's gains, weights and trigger; step limits, the DOB cutoff, `preview`
+  (off) and `plan_margin` are ours."""
   f = lambda x: jnp.asarray(x, dtype)
   params = ControllerParams(
       gains=tracking.paper_pi_gains(dtype), dob=tracking.paper_dob_params(dtype),
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
-      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)))
+      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), preview=f(0.0),
+      plan_margin=f(0.005))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
 
@@ -77,6 +83,9 @@ def check_params(params: ControllerParams):
     raise ValueError("timing: phase durations must be > 0")
   if np.asarray(params.trigger_margin) < 0:
     raise ValueError("trigger_margin: must be ≥ 0")
+  for name in ("preview", "plan_margin"):
+    if np.asarray(getattr(params, name)) < 0:
+      raise ValueError(f"{name}: must be ≥ 0")
 
 
 class ControllerState(NamedTuple):
@@ -115,9 +124,17 @@ def init(plant: LipParams, params: ControllerParams, obs: Observation, step_now,
       jnp.zeros((max_steps,), dtype), obs.com)
 
 
-def problems(plant: LipParams, params: ControllerParams, obs: Observation) -> step.StepProblem:
-  """The two step QPs, stance = right then left, as a StepProblem with a leading axis of 2."""
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
+def problems(plant: LipParams, params: ControllerParams, state: ControllerState,
+             obs: Observation) -> step.StepProblem:
+  """The two step QPs, stance = right then left, as a StepProblem with a leading axis of 2.
+
+  With `preview` > 0 the initial DCM is shifted by the VRP shift of the DOB's
+  estimate, as if that much of the disturbance lasted the whole swing (under
+  a constant disturbance, shifting ξ0 by δ shifts ξ_f by δ).
+  """
+  disturbance = tracking.dob_estimate(params.dob, state.tracker.dob)
+  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega) + (
+      params.preview * disturbance / (plant.mass * plant.omega**2))
   mirror = jnp.array([1.0, -1.0], xi.dtype)
   lo = jnp.stack([params.step_min, jnp.minimum(params.step_min * mirror, params.step_max * mirror)])
   hi = jnp.stack([params.step_max, jnp.maximum(params.step_min * mirror, params.step_max * mirror)])
@@ -125,18 +142,29 @@ def problems(plant: LipParams, params: ControllerParams, obs: Observation) -> st
   return step.StepProblem(
       xi0=two(xi[:2]), omega=two(plant.omega), swing_time=two(params.timing.swing),
       stance=obs.feet, corners=plant.foot[None] + obs.feet[:, None],
-      cmp_offset_max=two(plant.cmp_offset_max), step_min=lo, step_max=hi,
+      cmp_offset_max=two(jnp.maximum(plant.cmp_offset_max - params.plan_margin, 0.0)),
+      step_min=lo, step_max=hi,
       Q=two(params.Q), R=two(params.R), C=two(params.C))
 
 
 def needs_step(plant: LipParams, params: ControllerParams, state: ControllerState,
                obs: Observation):
-  """() bool: a step starts now (the trigger, in double support, or a pending step)."""
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
+  """() bool: a step starts now (the trigger, in double support, or a pending step).
+
+  Standing, the trigger is the paper's: the DCM more than `trigger_margin`
+  outside the support polygon. After a step the plan itself may leave the
+  DCM outside the polygon, within the CMP box (the footstep rule puts r_cmp,f
+  beside the new foot), so there it is the DCM more than `trigger_margin`
+  outside polygon ⊕ CMP box: the DCM's offset from its projection on the
+  polygon exceeds cmp_offset_max + margin on an axis.
+  """
+  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)[:2]
   support = support_polygon(plant.foot, obs.feet, obs.contact)
-  double = obs.contact[0] & obs.contact[1]
-  outside = polygon.signed_distance(xi[:2], support) > params.trigger_margin
-  return state.pending | (double & outside)
+  offset = xi - polygon.project(xi, support)
+  margin = params.trigger_margin
+  outside = jnp.where(state.stepping, jnp.any(jnp.abs(offset) > plant.cmp_offset_max + margin),
+                      jnp.sqrt(jnp.sum(offset**2)) > margin)
+  return state.pending | (obs.contact[0] & obs.contact[1] & outside)
 
 
 def begin_step(plant: LipParams, params: ControllerParams, state: ControllerState,
@@ -146,7 +174,7 @@ def begin_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
   """
-  plans = jax.vmap(step._solve)(problems(plant, params, obs))
+  plans = jax.vmap(step._solve)(problems(plant, params, state, obs))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
       (state.forced < 0) | (jnp.arange(2) == state.forced))
   stance = jnp.argmin(jnp.where(allowed, plans.cost, jnp.inf)).astype(jnp.int32)
@@ -186,9 +214,15 @@ def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
                                 ref, plant.mass, obs.ldot, plant.dt)
   swinging = state.stepping & (tau < params.timing.swing)
   contact = jnp.where(swinging, jnp.arange(2) == state.stance, True)
-  vrp = out.vrp[:2]
-  command = Command(cop=vrp, cmp=vrp, contact=contact, footstep=state.footstep)
-  return state._replace(tracker=tracker, xi_ref=xi_ref), command
+  # Command what the plant can realise, and give the observer that command
+  # as l̇_a: compared with an unrealisable one, a saturated CMP would read as
+  # a disturbance, and the DOB would wind up against the limit.
+  feet = jnp.where((contact & ~obs.contact)[:, None], state.footstep, obs.feet)
+  support = support_polygon(plant.foot, feet, contact)
+  cop, cmp = apply_limits(out.vrp[:2], out.vrp[:2], support, plant.cmp_offset_max)
+  realised = dcm.momentum_rate(obs.com, jnp.concatenate([cmp, out.vrp[2:]]), omega, plant.mass)
+  command = Command(cop=cop, cmp=cmp, contact=contact, footstep=state.footstep)
+  return state._replace(tracker=tracker._replace(commanded=realised), xi_ref=xi_ref), command
 
 
 def control(plant: LipParams, params: ControllerParams, state: ControllerState,

@@ -127,9 +127,14 @@ def dob_update(params: DOBParams, state: DOBState, measured_ldot, commanded_ldot
     (l̇_d (3,) N, new state). The compensation of Eq. 8 is `params.k_d * l̇_d`.
   """
   alpha = 1.0 - jnp.exp(-2.0 * jnp.pi * params.cutoff * dt)
-  filtered = state.filtered + alpha * (measured_ldot - commanded_ldot - state.filtered)
-  estimate = jnp.sign(filtered) * jnp.maximum(jnp.abs(filtered) - params.deadband, 0.0)
-  return estimate, DOBState(filtered)
+  state = DOBState(state.filtered + alpha * (measured_ldot - commanded_ldot - state.filtered))
+  return dob_estimate(params, state), state
+
+
+def dob_estimate(params: DOBParams, state: DOBState):
+  """l̇_d (3,) N: the filtered estimate through the deadband, sign(x)·max(|x| − db, 0)."""
+  filtered = state.filtered
+  return jnp.sign(filtered) * jnp.maximum(jnp.abs(filtered) - params.deadband, 0.0)
 
 
 def dob_vrp_term(params: DOBParams, estimate, mass, omega):

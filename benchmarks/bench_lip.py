@@ -1,0 +1,413 @@
+"""Benchmark of the closed-loop stack on the reduced-order model (issue 3 §6).
+
+Times `dcmjax.rollout.rollout` (plant, trigger, step QPs, trajectories, PI law
+with the DOB, outcome monitor) over batches of push scenarios, and beside it,
+in the same run, a bare loop: the point mass (`envs.lip.lip_step`) under the PI
+law alone (`dcmjax.tracking.dcm_pi`), vmapped, same dt, batch and pushes,
+`lax.scan` over the control steps, with no trigger, QP, trajectory, DOB,
+polygon or monitor. The bare loop's throughput is the peer.
+
+One scenario-step is one scenario advanced one control step; a rollout of B
+scenarios over a horizon T is B·round(T/dt) scenario-steps. Three sweeps share
+their measurements where they coincide:
+
+- throughput against batch (`--batches`) at one horizon (`--horizon`);
+- wall time against horizon (`--horizons`) at the push map's batch;
+- a push map (`--map`: directions × magnitudes) over `--map-horizon`.
+
+Every batch is a direction × magnitude grid with the map's magnitudes (0 to
+`--max-force` N) and B / n_mag directions over [0, 2π): the map's batch is the
+map itself. Prints one markdown table (and notes) and writes a PNG with two
+panels to `--out`.
+
+  PYTHONPATH=. python benchmarks/bench_lip.py [--quick] [--out benchmarks/out]
+"""
+
+import argparse
+import datetime
+import hashlib
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import dcmjax  # noqa: E402
+from dcmjax import controller, rollout, tracking  # noqa: E402
+from envs import lip  # noqa: E402
+from envs import push as push_lib  # noqa: E402
+
+SOURCES = ("dcmjax/rollout.py", "dcmjax/controller.py", "dcmjax/step.py", "dcmjax/tracking.py",
+           "dcmjax/trajectory.py", "dcmjax/polygon.py", "envs/lip.py", "envs/push.py")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(dcmjax.__file__)))
+REFERENCE_BARE = 2e8    # issue 3 §6: the bare loop on the 2-core VM, scenario-steps/s
+TARGET_FULL = 5e7       # issue 3 §6: the full stack's target, scenario-steps/s
+
+
+def log(*args):
+  print(*args, file=sys.stderr, flush=True)
+
+
+# --- machine and sources -------------------------------------------------------
+
+def machine():
+  model = "unknown"
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        if line.startswith("model name"):
+          model = line.split(":", 1)[1].strip()
+          break
+  except OSError:
+    pass
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+  device = jax.devices()[0]
+  return (f"{model}, {cores} cores ({platform.machine()}), {device.platform} device "
+          f"{device.device_kind}, jax {jax.__version__}")
+
+
+def source_digest():
+  """sha256 (12 hex digits) over the sources the rollout runs, as imported."""
+  h = hashlib.sha256()
+  for rel in SOURCES:
+    try:
+      with open(os.path.join(ROOT, rel), "rb") as f:
+        h.update(f.read())
+    except OSError:
+      h.update(b"missing " + rel.encode())
+  return h.hexdigest()[:12]
+
+
+def commit():
+  try:
+    head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", ROOT, "diff", "--quiet", "HEAD", "--", *SOURCES],
+                           capture_output=True).returncode != 0
+  except (OSError, subprocess.CalledProcessError):
+    return "unknown"
+  return f"{head}{' + uncommitted changes' if dirty else ''}"
+
+
+# --- memory --------------------------------------------------------------------
+
+def memory():
+  """(peak bytes so far, bytes available, what they are): the device's where it
+  reports them (GPU), else the process's peak RSS and the host's MemAvailable."""
+  stats = None
+  try:
+    stats = jax.devices()[0].memory_stats()
+  except Exception:  # noqa: BLE001 — not every backend has them
+    pass
+  if stats and "peak_bytes_in_use" in stats and "bytes_limit" in stats:
+    return stats["peak_bytes_in_use"], stats["bytes_limit"], "device peak"
+  peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+  available = None
+  try:
+    with open("/proc/meminfo") as f:
+      for line in f:
+        if line.startswith("MemAvailable:"):
+          available = int(line.split()[1]) * 1024 + peak   # what this process could reach
+  except OSError:
+    pass
+  return peak, available, "process peak RSS"
+
+
+# --- scenarios -----------------------------------------------------------------
+
+def grid(batch, n_mag, max_force, dtype):
+  """(magnitude, direction), (batch,) each: n_mag magnitudes 0..max_force fastest,
+  ceil(batch / n_mag) directions over [0, 2π), truncated to batch."""
+  n_dir = -(-batch // n_mag)
+  mag = np.tile(np.linspace(0.0, max_force, n_mag), n_dir)[:batch]
+  direction = np.repeat(np.linspace(0.0, 2 * np.pi, n_dir, endpoint=False), n_mag)[:batch]
+  return mag.astype(dtype), direction.astype(dtype)
+
+
+def scenarios(batch, n_mag, max_force, onset, duration, dtype):
+  base = lip.quiet_stance(push_lib.push(1.0, 0.0, onset, duration))
+  batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), base)
+  mag, direction = grid(batch, n_mag, max_force, dtype)
+  push = batched.push._replace(magnitude=jnp.asarray(mag)[:, None],
+                               direction=jnp.asarray(direction)[:, None])
+  return batched._replace(push=push)
+
+
+# --- the bare loop -------------------------------------------------------------
+
+def make_bare(plant, params):
+  """jit(scenarios, steps) -> (com, vel): point mass + PI law to the centre of the feet."""
+  gains = jax.tree.map(lambda g: g[:2], params.gains)    # x-y only
+
+  def run(scen, steps):
+    dtype = plant.mass.dtype
+    omega, mass, dt = plant.omega, plant.mass, plant.dt
+    batch = scen.feet.shape[0]
+    sched = jax.tree.map(lambda x: x.astype(dtype), scen.push)
+    # The push's force while it acts (one push per schedule), computed once.
+    force = jax.vmap(push_lib.force)(sched, sched.onset[:, 0])[:, :2]
+    onset, end = sched.onset[:, 0], sched.onset[:, 0] + sched.duration[:, 0]
+    centre = jnp.mean(scen.feet.astype(dtype), axis=1)
+    ref = tracking.DCMRef(centre, jnp.zeros_like(centre), omega, jnp.zeros((), dtype))
+    pi = tracking.PIState(jnp.zeros((batch, 2), dtype))
+    law = jax.vmap(tracking.dcm_pi, (None, 0, 0, tracking.DCMRef(0, 0, None, None), None))
+    plant_step = jax.vmap(lip.lip_step, (0, 0, 0, 0, None, None, None))
+
+    def body(carry, _):
+      com, vel, pi, t = carry
+      xi = com + vel / omega
+      vrp, pi = law(gains, pi, xi, ref, dt)
+      active = (t >= onset) & (t < end)
+      f = jnp.where(active[:, None], force, 0.0)
+      com, vel, _ = plant_step(com, vel, vrp, f, omega, mass, dt)
+      return (com, vel, pi, t + dt), None
+
+    com0 = scen.com.astype(dtype)
+    vel0 = scen.com_vel.astype(dtype)
+    (com, vel, _, _), _ = jax.lax.scan(body, (com0, vel0, pi, jnp.zeros((), dtype)), None,
+                                       length=steps)
+    return com, vel
+
+  return jax.jit(run, static_argnames="steps")
+
+
+# --- timing --------------------------------------------------------------------
+
+def time_calls(fn, repeats, budget_s=None, max_repeats=20):
+  """(first call s, median s, repeats, last result): the first call (compile and
+  one run) alone, then `repeats` calls, or as many as fit budget_s (3 to max)."""
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(fn())
+  first = time.perf_counter() - t0
+  if budget_s is not None:
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    one = time.perf_counter() - t0
+    repeats = int(np.clip(budget_s / max(one, 1e-9), 3, max_repeats))
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    times.append(time.perf_counter() - t0)
+  return first, statistics.median(times), repeats, out
+
+
+def fmt_rate(x):
+  return f"{x:.3g}"
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--batches", type=lambda s: int(float(s)), nargs="+",
+                      default=[1_000, 10_000, 100_000, 1_000_000])
+  parser.add_argument("--horizon", type=float, default=0.2,
+                      help="s, horizon of the batch sweep (default 0.2: 40 control steps, "
+                           "through the push's onset and the first steps)")
+  parser.add_argument("--horizons", type=float, nargs="+", default=[0.2, 0.5, 1.0, 2.0, 5.0],
+                      help="s, horizons of the horizon sweep, at the map's batch")
+  parser.add_argument("--map", type=int, nargs=2, default=[100, 100], metavar=("N_DIR", "N_MAG"),
+                      help="push map: directions × magnitudes")
+  parser.add_argument("--map-horizon", type=float, default=5.0, help="s")
+  parser.add_argument("--max-force", type=float, default=400.0, help="N, the largest push")
+  parser.add_argument("--onset", type=float, default=0.1, help="s, push onset")
+  parser.add_argument("--duration", type=float, default=0.25, help="s, push duration")
+  parser.add_argument("--dt", type=float, default=0.005, help="s, control period")
+  parser.add_argument("--repeats", type=int, default=2,
+                      help="timed calls of each rollout after the first (median taken)")
+  parser.add_argument("--bare-budget", type=float, default=1.0,
+                      help="s of timed calls of each bare loop (3 to 20 calls)")
+  parser.add_argument("--memory-fraction", type=float, default=0.8,
+                      help="a batch whose extrapolated peak memory exceeds this fraction of "
+                           "what is available is scaled down")
+  parser.add_argument("--quick", action="store_true",
+                      help="batches 1e3 and 1e4, a 10 × 100 map, horizons 0.2, 1, 5 s")
+  parser.add_argument("--out", default=os.path.join("benchmarks", "out"),
+                      help="folder of the PNG (bench_lip.png)")
+  args = parser.parse_args()
+  if args.quick:
+    args.batches, args.map, args.horizons = [1_000, 10_000], [10, 100], [0.2, 1.0, 5.0]
+  if args.repeats < 2:
+    parser.error("--repeats: at least 2")
+  n_dir, n_mag = args.map
+  map_batch = n_dir * n_mag
+  batches = sorted(set(args.batches))
+  horizons = sorted(set(args.horizons) | {args.map_horizon})
+
+  started = datetime.datetime.now().astimezone()
+  wall0 = time.perf_counter()
+  digest = source_digest()
+  print(f"date: {started.isoformat(timespec='seconds')}")
+  print(f"machine: {machine()}")
+  print(f"command: {' '.join([os.path.basename(sys.executable)] + sys.argv)}")
+  print(f"sources: sha256 {digest} over {', '.join(SOURCES)} (commit {commit()})")
+
+  plant = lip.default_params(dt=args.dt)
+  params = controller.default_params()
+  dtype = np.dtype(plant.mass.dtype)
+  steps_of = lambda h: int(round(h / float(plant.dt)))
+  bare = make_bare(plant, params)
+
+  # The measurements: (batch, horizon) -> roles.
+  plan = {}
+  for b in batches:
+    plan.setdefault((b, args.horizon), []).append("batch")
+  for h in horizons:
+    plan.setdefault((map_batch, h), []).append("horizon")
+  plan.setdefault((map_batch, args.map_horizon), []).append(f"map {n_dir}×{n_mag}")
+
+  results = {}
+  notes = []
+  prev = None   # (batch, peak bytes) of the largest batch run so far
+  for batch, horizon in sorted(plan, key=lambda k: (k[0], k[1])):
+    steps = steps_of(horizon)
+    roles = plan[(batch, horizon)]
+    run_batch = batch
+    peak, available, _ = memory()
+    if prev is not None and available is not None and batch > prev[0]:
+      estimate = prev[1] * batch / prev[0]
+      if estimate > args.memory_fraction * available:
+        run_batch = max(prev[0], int(prev[0] * args.memory_fraction * available / prev[1]))
+        notes.append(f"batch {batch:,}: extrapolated peak memory {estimate / 2**30:.1f} GiB "
+                     f"exceeds {args.memory_fraction:g} of {available / 2**30:.1f} GiB "
+                     f"available; ran batch {run_batch:,} instead")
+    log(f"full stack: batch {run_batch:,}, horizon {horizon:g} s ({steps} steps) [{', '.join(roles)}]")
+    scen = scenarios(run_batch, n_mag, args.max_force, args.onset, args.duration, dtype)
+    jax.block_until_ready(scen)
+    full_fn = lambda: rollout.rollout(plant, params, scen, horizon)[0]
+    first, median, reps, outcome = time_calls(full_fn, args.repeats)
+    peak, available, _ = memory()
+    prev = (run_batch, peak) if prev is None or run_batch >= prev[0] else prev
+    reason = np.asarray(outcome.reason)
+    counts = np.bincount(reason, minlength=len(rollout.REASONS))
+    recovered = float(np.mean(np.asarray(outcome.recovered)))
+    log(f"  first call {first:.2f} s, median {median:.3f} s over {reps}, "
+        f"{run_batch * steps / median:.3g} scenario-steps/s, recovered {recovered:.3f}, "
+        f"peak memory {peak / 2**30:.2f} GiB")
+    log(f"bare loop: batch {run_batch:,}, {steps} steps")
+    b_first, b_median, b_reps, _ = time_calls(lambda: bare(scen, steps), None,
+                                              budget_s=args.bare_budget)
+    log(f"  first call {b_first:.2f} s, median {b_median * 1e3:.2f} ms over {b_reps}, "
+        f"{run_batch * steps / b_median:.3g} scenario-steps/s")
+    results[(batch, horizon)] = dict(
+        roles=roles, batch=run_batch, horizon=horizon, steps=steps, first=first,
+        median=median, reps=reps, rate=run_batch * steps / median, counts=counts,
+        recovered=recovered, peak=peak, b_first=b_first, b_median=b_median, b_reps=b_reps,
+        b_rate=run_batch * steps / b_median)
+    del scen, outcome
+
+  # --- table -------------------------------------------------------------------
+  print()
+  print("| role | batch | horizon (s) | control steps | scenario-steps per call "
+        "| first call, full (s) | compile ≈ (s) | median, full (s) | repeats "
+        "| full (scenario-steps/s) | bare (scenario-steps/s) | full / bare "
+        "| median, bare (s) | recovered | " + " | ".join(rollout.REASONS) + " |")
+  print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+        + "---:|" * len(rollout.REASONS))
+  for key in sorted(results):
+    r = results[key]
+    print(f"| {', '.join(r['roles'])} | {r['batch']:,} | {r['horizon']:g} | {r['steps']:,} "
+          f"| {r['batch'] * r['steps']:.3g} | {r['first']:.2f} "
+          f"| {max(r['first'] - r['median'], 0.0):.2f} | {r['median']:.3g} | {r['reps']} "
+          f"| {fmt_rate(r['rate'])} | {fmt_rate(r['b_rate'])} | {r['rate'] / r['b_rate']:.3g} "
+          f"| {r['b_median']:.3g} | {r['recovered']:.3f} | "
+          + " | ".join(f"{c:,}" for c in r["counts"]) + " |")
+  print()
+
+  # --- notes -------------------------------------------------------------------
+  m = results[(map_batch, args.map_horizon)]
+  print(f"- Push map {n_dir} directions × {n_mag} magnitudes (0 to {args.max_force:g} N, "
+        f"onset {args.onset:g} s, {args.duration:g} s long), {args.map_horizon:g} s horizon "
+        f"({m['steps']} steps of dt = {float(plant.dt):g} s): wall time {m['median']:.3g} s "
+        f"(median of {m['reps']}; first call with compilation {m['first']:.2f} s), "
+        f"{m['recovered']:.1%} recovered.")
+  rows = [results[(b, args.horizon)] for b in batches]
+  if len(rows) > 1:
+    x = np.log([r["batch"] for r in rows])
+    slope = np.polyfit(x, np.log([r["median"] for r in rows]), 1)[0]
+    b_slope = np.polyfit(x, np.log([r["b_median"] for r in rows]), 1)[0]
+    print(f"- Batch sweep at {args.horizon:g} s: wall time ∝ batch^{slope:.2f} (full), "
+          f"batch^{b_slope:.2f} (bare), least squares on log-log over batches "
+          f"{rows[0]['batch']:,} to {rows[-1]['batch']:,}.")
+  hrows = [results[(map_batch, h)] for h in horizons]
+  if len(hrows) > 1:
+    x = np.log([r["horizon"] for r in hrows])
+    slope = np.polyfit(x, np.log([r["median"] for r in hrows]), 1)[0]
+    b_slope = np.polyfit(x, np.log([r["b_median"] for r in hrows]), 1)[0]
+    print(f"- Horizon sweep at batch {map_batch:,}: wall time ∝ horizon^{slope:.2f} (full), "
+          f"horizon^{b_slope:.2f} (bare), over {hrows[0]['horizon']:g} to "
+          f"{hrows[-1]['horizon']:g} s.")
+  best = max(results.values(), key=lambda r: r["rate"])
+  best_b = max(results.values(), key=lambda r: r["b_rate"])
+  print(f"- Best full stack {best['rate']:.3g} scenario-steps/s (batch {best['batch']:,}, "
+        f"{best['horizon']:g} s), best bare loop {best_b['b_rate']:.3g} (batch "
+        f"{best_b['batch']:,}, {best_b['horizon']:g} s). Issue 3 §6 reference: bare ≈ "
+        f"{REFERENCE_BARE:.0e}/s on the 2-core VM, full-stack target ≥ {TARGET_FULL:.0e}/s "
+        f"(full / bare ≥ 0.25).")
+  print(f"- Full: `rollout.rollout(plant, params, scenarios, horizon)` with "
+        f"`envs.lip.default_params(dt={float(plant.dt):g})`, `controller.default_params()` "
+        f"({dtype.name}), its defaults (max_steps 2, group max(8, B/16), keys 0..B−1 made in "
+        f"each call); every call blocked on with `jax.block_until_ready`. The first call "
+        f"compiles and runs; compile ≈ first − median. Bare: `jit(lax.scan)` of vmapped "
+        f"`tracking.dcm_pi` (x-y gains, reference at rest at the feet's centre) and "
+        f"`lip.lip_step` under the same pushes (the force computed once, switched on in its "
+        f"window), timed for about {args.bare_budget:g} s per row.")
+  peak, available, kind = memory()
+  print(f"- Every batch is a direction × magnitude grid: {n_mag} magnitudes and B / {n_mag} "
+        f"directions. Peak memory of the run ({kind}): {peak / 2**30:.2f} GiB of "
+        f"{(available or float('nan')) / 2**30:.1f} GiB available.")
+  for note in notes:
+    print(f"- {note}")
+
+  # --- figure ------------------------------------------------------------------
+  path = plot(args, results, batches, horizons, map_batch)
+  print(f"- Figure: {path}")
+  if source_digest() != digest:
+    print("- WARNING: the sources changed on disk during the run (timed: the version above)")
+  print(f"\ntotal wall time {time.perf_counter() - wall0:.0f} s")
+
+
+def plot(args, results, batches, horizons, map_batch):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+  rows = [results[(b, args.horizon)] for b in batches]
+  x = [r["batch"] for r in rows]
+  ax1.loglog(x, [r["rate"] for r in rows], "o-", label="full stack (rollout)")
+  ax1.loglog(x, [r["b_rate"] for r in rows], "s--", label="bare loop (PI + point mass)")
+  ax1.axhline(TARGET_FULL, color="grey", lw=0.8, ls=":", label=f"target {TARGET_FULL:.0e}/s")
+  ax1.set_xlabel("batch (scenarios)")
+  ax1.set_ylabel("scenario-steps / s")
+  ax1.set_title(f"throughput vs batch, horizon {args.horizon:g} s")
+  ax1.grid(True, which="both", alpha=0.3)
+  ax1.legend(fontsize=8)
+  hrows = [results[(map_batch, h)] for h in horizons]
+  hx = [r["horizon"] for r in hrows]
+  ax2.loglog(hx, [r["median"] for r in hrows], "o-", label="full stack (rollout)")
+  ax2.loglog(hx, [r["b_median"] for r in hrows], "s--", label="bare loop")
+  ax2.set_xlabel("horizon (s)")
+  ax2.set_ylabel("wall time per call (s)")
+  ax2.set_title(f"wall time vs horizon, batch {map_batch:,}")
+  ax2.grid(True, which="both", alpha=0.3)
+  ax2.legend(fontsize=8)
+  fig.suptitle(f"dcmjax closed loop, {jax.devices()[0].platform}, dt {args.dt:g} s", fontsize=10)
+  fig.tight_layout()
+  os.makedirs(args.out, exist_ok=True)
+  path = os.path.join(args.out, "bench_lip.png")
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+  return path
+
+
+if __name__ == "__main__":
+  main()
