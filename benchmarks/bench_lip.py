@@ -5,20 +5,21 @@ with the DOB, outcome monitor) over batches of push scenarios, and beside it,
 in the same run, a bare loop: the point mass (`envs.lip.lip_step`) under the PI
 law alone (`dcmjax.tracking.dcm_pi`), vmapped, same dt, batch and pushes,
 `lax.scan` over the control steps, with no trigger, QP, trajectory, DOB,
-polygon or monitor. The bare loop's throughput is the peer.
+polygon or monitor. The bare loop's throughput is the peer; its arrays are
+(2, B), and the same loop with (B, 2) arrays (rollout's layout) is timed too.
 
 One scenario-step is one scenario advanced one control step; a rollout of B
 scenarios over a horizon T is B·round(T/dt) scenario-steps. Three sweeps share
 their measurements where they coincide:
 
 - throughput against batch (`--batches`) at one horizon (`--horizon`);
-- wall time against horizon (`--horizons`) at the push map's batch;
+- wall time against horizon (`--horizons`) at one batch (`--sweep-batch`);
 - a push map (`--map`: directions × magnitudes) over `--map-horizon`.
 
 Every batch is a direction × magnitude grid with the map's magnitudes (0 to
-`--max-force` N) and B / n_mag directions over [0, 2π): the map's batch is the
-map itself. Prints one markdown table (and notes) and writes a PNG with two
-panels to `--out`.
+`--max-force` N) and B / n_mag directions over [0, 2π), so the map's batch is
+the map itself. Prints one markdown table (and notes) and writes a PNG with
+two panels (throughput against batch, wall time against horizon) to `--out`.
 
   PYTHONPATH=. python benchmarks/bench_lip.py [--quick] [--out benchmarks/out]
 """
@@ -26,7 +27,6 @@ panels to `--out`.
 import argparse
 import datetime
 import hashlib
-import math
 import os
 import platform
 import resource
@@ -144,40 +144,52 @@ def scenarios(batch, n_mag, max_force, onset, duration, dtype):
 
 # --- the bare loop -------------------------------------------------------------
 
-def make_bare(plant, params):
-  """jit(scenarios, steps) -> (com, vel): point mass + PI law to the centre of the feet."""
+def make_bare(plant, params, batch_major=False):
+  """jit(scenarios, steps) -> (com, vel): point mass + PI law to the centre of the feet.
+
+  vmapped over the scenarios' axis; by default the loop's arrays are (2, B)
+  (batch last), with `batch_major` (B, 2) as in `rollout`.
+  """
   gains = jax.tree.map(lambda g: g[:2], params.gains)    # x-y only
+  ax = 0 if batch_major else 1
+  law = jax.vmap(tracking.dcm_pi, (None, ax, ax, tracking.DCMRef(ax, ax, None, None), None), ax)
+  plant_step = jax.vmap(lip.lip_step, (ax, ax, ax, ax, None, None, None), ax)
+  layout = (lambda x: x) if batch_major else (lambda x: x.T)
 
   def run(scen, steps):
     dtype = plant.mass.dtype
     omega, mass, dt = plant.omega, plant.mass, plant.dt
-    batch = scen.feet.shape[0]
     sched = jax.tree.map(lambda x: x.astype(dtype), scen.push)
     # The push's force while it acts (one push per schedule), computed once.
-    force = jax.vmap(push_lib.force)(sched, sched.onset[:, 0])[:, :2]
+    force = layout(jax.vmap(push_lib.force)(sched, sched.onset[:, 0])[:, :2])
     onset, end = sched.onset[:, 0], sched.onset[:, 0] + sched.duration[:, 0]
-    centre = jnp.mean(scen.feet.astype(dtype), axis=1)
+    centre = layout(jnp.mean(scen.feet.astype(dtype), axis=1))
     ref = tracking.DCMRef(centre, jnp.zeros_like(centre), omega, jnp.zeros((), dtype))
-    pi = tracking.PIState(jnp.zeros((batch, 2), dtype))
-    law = jax.vmap(tracking.dcm_pi, (None, 0, 0, tracking.DCMRef(0, 0, None, None), None))
-    plant_step = jax.vmap(lip.lip_step, (0, 0, 0, 0, None, None, None))
+    pi = tracking.PIState(jnp.zeros_like(centre))
+    on = (lambda a: a[:, None]) if batch_major else (lambda a: a[None])
 
     def body(carry, _):
       com, vel, pi, t = carry
       xi = com + vel / omega
       vrp, pi = law(gains, pi, xi, ref, dt)
-      active = (t >= onset) & (t < end)
-      f = jnp.where(active[:, None], force, 0.0)
+      f = jnp.where(on((t >= onset) & (t < end)), force, 0.0)
       com, vel, _ = plant_step(com, vel, vrp, f, omega, mass, dt)
       return (com, vel, pi, t + dt), None
 
-    com0 = scen.com.astype(dtype)
-    vel0 = scen.com_vel.astype(dtype)
+    com0, vel0 = layout(scen.com.astype(dtype)), layout(scen.com_vel.astype(dtype))
     (com, vel, _, _), _ = jax.lax.scan(body, (com0, vel0, pi, jnp.zeros((), dtype)), None,
                                        length=steps)
-    return com, vel
+    return layout(com), layout(vel)
 
   return jax.jit(run, static_argnames="steps")
+
+
+def load():
+  try:
+    with open("/proc/loadavg") as f:
+      return " ".join(f.read().split()[:3])
+  except OSError:
+    return "unknown"
 
 
 # --- timing --------------------------------------------------------------------
@@ -209,11 +221,13 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--batches", type=lambda s: int(float(s)), nargs="+",
                       default=[1_000, 10_000, 100_000, 1_000_000])
-  parser.add_argument("--horizon", type=float, default=0.2,
-                      help="s, horizon of the batch sweep (default 0.2: 40 control steps, "
+  parser.add_argument("--horizon", type=float, default=0.15,
+                      help="s, horizon of the batch sweep (default 0.15: 30 control steps, "
                            "through the push's onset and the first steps)")
-  parser.add_argument("--horizons", type=float, nargs="+", default=[0.2, 0.5, 1.0, 2.0, 5.0],
-                      help="s, horizons of the horizon sweep, at the map's batch")
+  parser.add_argument("--horizons", type=float, nargs="+", default=[0.15, 0.5, 1.0, 2.0, 5.0],
+                      help="s, horizons of the horizon sweep")
+  parser.add_argument("--sweep-batch", type=lambda s: int(float(s)), default=1_000,
+                      help="batch of the horizon sweep")
   parser.add_argument("--map", type=int, nargs=2, default=[100, 100], metavar=("N_DIR", "N_MAG"),
                       help="push map: directions × magnitudes")
   parser.add_argument("--map-horizon", type=float, default=5.0, help="s")
@@ -223,24 +237,25 @@ def main():
   parser.add_argument("--dt", type=float, default=0.005, help="s, control period")
   parser.add_argument("--repeats", type=int, default=2,
                       help="timed calls of each rollout after the first (median taken)")
-  parser.add_argument("--bare-budget", type=float, default=1.0,
+  parser.add_argument("--bare-budget", type=float, default=0.5,
                       help="s of timed calls of each bare loop (3 to 20 calls)")
   parser.add_argument("--memory-fraction", type=float, default=0.8,
                       help="a batch whose extrapolated peak memory exceeds this fraction of "
                            "what is available is scaled down")
   parser.add_argument("--quick", action="store_true",
-                      help="batches 1e3 and 1e4, a 10 × 100 map, horizons 0.2, 1, 5 s")
+                      help="batches 1e3 and 1e4, horizons 0.15 and 1 s, a 10 × 100 map over 1 s")
   parser.add_argument("--out", default=os.path.join("benchmarks", "out"),
                       help="folder of the PNG (bench_lip.png)")
   args = parser.parse_args()
   if args.quick:
-    args.batches, args.map, args.horizons = [1_000, 10_000], [10, 100], [0.2, 1.0, 5.0]
+    args.batches, args.horizons, args.sweep_batch = [1_000, 10_000], [0.15, 1.0], 1_000
+    args.map, args.map_horizon = [10, 100], 1.0
   if args.repeats < 2:
     parser.error("--repeats: at least 2")
   n_dir, n_mag = args.map
   map_batch = n_dir * n_mag
   batches = sorted(set(args.batches))
-  horizons = sorted(set(args.horizons) | {args.map_horizon})
+  horizons = sorted(set(args.horizons))
 
   started = datetime.datetime.now().astimezone()
   wall0 = time.perf_counter()
@@ -249,29 +264,31 @@ def main():
   print(f"machine: {machine()}")
   print(f"command: {' '.join([os.path.basename(sys.executable)] + sys.argv)}")
   print(f"sources: sha256 {digest} over {', '.join(SOURCES)} (commit {commit()})")
+  load0 = load()
 
   plant = lip.default_params(dt=args.dt)
   params = controller.default_params()
   dtype = np.dtype(plant.mass.dtype)
   steps_of = lambda h: int(round(h / float(plant.dt)))
   bare = make_bare(plant, params)
+  bare_bm = make_bare(plant, params, batch_major=True)
 
   # The measurements: (batch, horizon) -> roles.
   plan = {}
   for b in batches:
     plan.setdefault((b, args.horizon), []).append("batch")
   for h in horizons:
-    plan.setdefault((map_batch, h), []).append("horizon")
+    plan.setdefault((args.sweep_batch, h), []).append("horizon")
   plan.setdefault((map_batch, args.map_horizon), []).append(f"map {n_dir}×{n_mag}")
 
   results = {}
   notes = []
   prev = None   # (batch, peak bytes) of the largest batch run so far
-  for batch, horizon in sorted(plan, key=lambda k: (k[0], k[1])):
+  for batch, horizon in sorted(plan):
     steps = steps_of(horizon)
     roles = plan[(batch, horizon)]
     run_batch = batch
-    peak, available, _ = memory()
+    _, available, _ = memory()
     if prev is not None and available is not None and batch > prev[0]:
       estimate = prev[1] * batch / prev[0]
       if estimate > args.memory_fraction * available:
@@ -279,37 +296,42 @@ def main():
         notes.append(f"batch {batch:,}: extrapolated peak memory {estimate / 2**30:.1f} GiB "
                      f"exceeds {args.memory_fraction:g} of {available / 2**30:.1f} GiB "
                      f"available; ran batch {run_batch:,} instead")
-    log(f"full stack: batch {run_batch:,}, horizon {horizon:g} s ({steps} steps) [{', '.join(roles)}]")
+    log(f"full stack: batch {run_batch:,}, horizon {horizon:g} s ({steps} steps) "
+        f"[{', '.join(roles)}]")
     scen = scenarios(run_batch, n_mag, args.max_force, args.onset, args.duration, dtype)
     jax.block_until_ready(scen)
-    full_fn = lambda: rollout.rollout(plant, params, scen, horizon)[0]
+    full_fn = lambda s=scen, h=horizon: rollout.rollout(plant, params, s, h)[0]
     first, median, reps, outcome = time_calls(full_fn, args.repeats)
-    peak, available, _ = memory()
-    prev = (run_batch, peak) if prev is None or run_batch >= prev[0] else prev
-    reason = np.asarray(outcome.reason)
-    counts = np.bincount(reason, minlength=len(rollout.REASONS))
+    peak, _, _ = memory()
+    if prev is None or run_batch >= prev[0]:
+      prev = (run_batch, peak)
+    counts = np.bincount(np.asarray(outcome.reason), minlength=len(rollout.REASONS))
     recovered = float(np.mean(np.asarray(outcome.recovered)))
     log(f"  first call {first:.2f} s, median {median:.3f} s over {reps}, "
         f"{run_batch * steps / median:.3g} scenario-steps/s, recovered {recovered:.3f}, "
         f"peak memory {peak / 2**30:.2f} GiB")
-    log(f"bare loop: batch {run_batch:,}, {steps} steps")
-    b_first, b_median, b_reps, _ = time_calls(lambda: bare(scen, steps), None,
-                                              budget_s=args.bare_budget)
-    log(f"  first call {b_first:.2f} s, median {b_median * 1e3:.2f} ms over {b_reps}, "
-        f"{run_batch * steps / b_median:.3g} scenario-steps/s")
+    bare_times = []
+    for fn in (bare, bare_bm):
+      b_first, b_median, b_reps, _ = time_calls(lambda f=fn, s=scen, n=steps: f(s, n), None,
+                                                budget_s=args.bare_budget)
+      bare_times.append((b_first, b_median, b_reps))
+    log(f"  bare loop: median {bare_times[0][1] * 1e3:.2f} ms over {bare_times[0][2]}, "
+        f"{run_batch * steps / bare_times[0][1]:.3g} scenario-steps/s; batch-major "
+        f"{run_batch * steps / bare_times[1][1]:.3g}")
     results[(batch, horizon)] = dict(
         roles=roles, batch=run_batch, horizon=horizon, steps=steps, first=first,
         median=median, reps=reps, rate=run_batch * steps / median, counts=counts,
-        recovered=recovered, peak=peak, b_first=b_first, b_median=b_median, b_reps=b_reps,
-        b_rate=run_batch * steps / b_median)
+        recovered=recovered, peak=peak, b_median=bare_times[0][1], b_reps=bare_times[0][2],
+        b_rate=run_batch * steps / bare_times[0][1], bm_rate=run_batch * steps / bare_times[1][1])
     del scen, outcome
 
   # --- table -------------------------------------------------------------------
   print()
   print("| role | batch | horizon (s) | control steps | scenario-steps per call "
-        "| first call, full (s) | compile ≈ (s) | median, full (s) | repeats "
+        "| full: first call (s) | full: compile ≈ (s) | full: median (s) | repeats "
         "| full (scenario-steps/s) | bare (scenario-steps/s) | full / bare "
-        "| median, bare (s) | recovered | " + " | ".join(rollout.REASONS) + " |")
+        "| bare, batch-major (scenario-steps/s) | recovered | "
+        + " | ".join(rollout.REASONS) + " |")
   print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
         + "---:|" * len(rollout.REASONS))
   for key in sorted(results):
@@ -317,8 +339,8 @@ def main():
     print(f"| {', '.join(r['roles'])} | {r['batch']:,} | {r['horizon']:g} | {r['steps']:,} "
           f"| {r['batch'] * r['steps']:.3g} | {r['first']:.2f} "
           f"| {max(r['first'] - r['median'], 0.0):.2f} | {r['median']:.3g} | {r['reps']} "
-          f"| {fmt_rate(r['rate'])} | {fmt_rate(r['b_rate'])} | {r['rate'] / r['b_rate']:.3g} "
-          f"| {r['b_median']:.3g} | {r['recovered']:.3f} | "
+          f"| {r['rate']:.3g} | {r['b_rate']:.3g} | {r['rate'] / r['b_rate']:.3g} "
+          f"| {r['bm_rate']:.3g} | {r['recovered']:.3f} | "
           + " | ".join(f"{c:,}" for c in r["counts"]) + " |")
   print()
 
@@ -327,7 +349,7 @@ def main():
   print(f"- Push map {n_dir} directions × {n_mag} magnitudes (0 to {args.max_force:g} N, "
         f"onset {args.onset:g} s, {args.duration:g} s long), {args.map_horizon:g} s horizon "
         f"({m['steps']} steps of dt = {float(plant.dt):g} s): wall time {m['median']:.3g} s "
-        f"(median of {m['reps']}; first call with compilation {m['first']:.2f} s), "
+        f"(median of {m['reps']}; first call, with compilation, {m['first']:.2f} s), "
         f"{m['recovered']:.1%} recovered.")
   rows = [results[(b, args.horizon)] for b in batches]
   if len(rows) > 1:
@@ -337,14 +359,14 @@ def main():
     print(f"- Batch sweep at {args.horizon:g} s: wall time ∝ batch^{slope:.2f} (full), "
           f"batch^{b_slope:.2f} (bare), least squares on log-log over batches "
           f"{rows[0]['batch']:,} to {rows[-1]['batch']:,}.")
-  hrows = [results[(map_batch, h)] for h in horizons]
+  hrows = [results[(args.sweep_batch, h)] for h in horizons]
   if len(hrows) > 1:
     x = np.log([r["horizon"] for r in hrows])
     slope = np.polyfit(x, np.log([r["median"] for r in hrows]), 1)[0]
     b_slope = np.polyfit(x, np.log([r["b_median"] for r in hrows]), 1)[0]
-    print(f"- Horizon sweep at batch {map_batch:,}: wall time ∝ horizon^{slope:.2f} (full), "
-          f"horizon^{b_slope:.2f} (bare), over {hrows[0]['horizon']:g} to "
-          f"{hrows[-1]['horizon']:g} s.")
+    print(f"- Horizon sweep at batch {args.sweep_batch:,}: wall time ∝ horizon^{slope:.2f} "
+          f"(full), horizon^{b_slope:.2f} (bare), least squares on log-log over "
+          f"{hrows[0]['horizon']:g} to {hrows[-1]['horizon']:g} s.")
   best = max(results.values(), key=lambda r: r["rate"])
   best_b = max(results.values(), key=lambda r: r["b_rate"])
   print(f"- Best full stack {best['rate']:.3g} scenario-steps/s (batch {best['batch']:,}, "
@@ -354,28 +376,31 @@ def main():
         f"(full / bare ≥ 0.25).")
   print(f"- Full: `rollout.rollout(plant, params, scenarios, horizon)` with "
         f"`envs.lip.default_params(dt={float(plant.dt):g})`, `controller.default_params()` "
-        f"({dtype.name}), its defaults (max_steps 2, group max(8, B/16), keys 0..B−1 made in "
-        f"each call); every call blocked on with `jax.block_until_ready`. The first call "
-        f"compiles and runs; compile ≈ first − median. Bare: `jit(lax.scan)` of vmapped "
-        f"`tracking.dcm_pi` (x-y gains, reference at rest at the feet's centre) and "
-        f"`lip.lip_step` under the same pushes (the force computed once, switched on in its "
-        f"window), timed for about {args.bare_budget:g} s per row.")
+        f"({dtype.name}) and rollout's defaults (max_steps 2, group max(8, B/16), keys "
+        f"0..B−1 made in each call), blocked on with `jax.block_until_ready`. Its first call "
+        f"compiles and runs once; compile ≈ first − median. Bare: `jit(lax.scan)` of "
+        f"vmapped `tracking.dcm_pi` (x-y gains, reference at rest at the feet's centre) and "
+        f"`lip.lip_step` under the same pushes (each force computed once, switched on in its "
+        f"window), arrays (2, B); batch-major is the same loop with (B, 2) arrays, the "
+        f"layout of rollout's state. Bare loops: first call apart, then about "
+        f"{args.bare_budget:g} s of calls (3 to 20), median.")
   peak, available, kind = memory()
   print(f"- Every batch is a direction × magnitude grid: {n_mag} magnitudes and B / {n_mag} "
         f"directions. Peak memory of the run ({kind}): {peak / 2**30:.2f} GiB of "
         f"{(available or float('nan')) / 2**30:.1f} GiB available.")
+  print(f"- Load average (1, 5, 15 min) at the start: {load0}; at the end: {load()}.")
   for note in notes:
     print(f"- {note}")
 
   # --- figure ------------------------------------------------------------------
-  path = plot(args, results, batches, horizons, map_batch)
+  path = plot(args, results, batches, horizons)
   print(f"- Figure: {path}")
   if source_digest() != digest:
     print("- WARNING: the sources changed on disk during the run (timed: the version above)")
   print(f"\ntotal wall time {time.perf_counter() - wall0:.0f} s")
 
 
-def plot(args, results, batches, horizons, map_batch):
+def plot(args, results, batches, horizons):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -385,19 +410,20 @@ def plot(args, results, batches, horizons, map_batch):
   x = [r["batch"] for r in rows]
   ax1.loglog(x, [r["rate"] for r in rows], "o-", label="full stack (rollout)")
   ax1.loglog(x, [r["b_rate"] for r in rows], "s--", label="bare loop (PI + point mass)")
+  ax1.loglog(x, [r["bm_rate"] for r in rows], "^:", label="bare loop, batch-major")
   ax1.axhline(TARGET_FULL, color="grey", lw=0.8, ls=":", label=f"target {TARGET_FULL:.0e}/s")
   ax1.set_xlabel("batch (scenarios)")
   ax1.set_ylabel("scenario-steps / s")
   ax1.set_title(f"throughput vs batch, horizon {args.horizon:g} s")
   ax1.grid(True, which="both", alpha=0.3)
   ax1.legend(fontsize=8)
-  hrows = [results[(map_batch, h)] for h in horizons]
+  hrows = [results[(args.sweep_batch, h)] for h in horizons]
   hx = [r["horizon"] for r in hrows]
   ax2.loglog(hx, [r["median"] for r in hrows], "o-", label="full stack (rollout)")
   ax2.loglog(hx, [r["b_median"] for r in hrows], "s--", label="bare loop")
   ax2.set_xlabel("horizon (s)")
   ax2.set_ylabel("wall time per call (s)")
-  ax2.set_title(f"wall time vs horizon, batch {map_batch:,}")
+  ax2.set_title(f"wall time vs horizon, batch {args.sweep_batch:,}")
   ax2.grid(True, which="both", alpha=0.3)
   ax2.legend(fontsize=8)
   fig.suptitle(f"dcmjax closed loop, {jax.devices()[0].platform}, dt {args.dt:g} s", fontsize=10)

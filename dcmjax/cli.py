@@ -113,6 +113,9 @@ def build_parser():
   p.add_argument("--out", default="capture.npz", help="output .npz (default ./capture.npz)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
   p.set_defaults(func=_capture)
+
+  from dcmjax import simulate
+  simulate.add_parser(sub)
   return parser
 
 

@@ -39,7 +39,7 @@ RECOVERED, NAN, DIVERGED, NO_PLAN, STEP_LIMIT, NOT_AT_REST = range(len(REASONS))
 class Limits(NamedTuple):
   """Outcome thresholds."""
   fall_distance: float = 1.0  # m, DCM outside the support polygon: a fall
-  rest_speed: float = 0.05    # m/s, CoM speed at rest
+  rest_speed: float = 0.02    # m/s, CoM speed at rest
 
 
 class Monitor(NamedTuple):
@@ -198,11 +198,19 @@ def rollout(plant: lip.LipParams, params: controller.ControllerParams, scenarios
   if max_steps < 1:
     raise ValueError(f"max_steps: must be ≥ 1, got {max_steps}")
   steps = int(round(float(horizon) / float(plant.dt)))
+  params = _cast(params, plant.mass.dtype)
   if keys is None:
     keys = jax.vmap(jax.random.key)(jnp.arange(batch))
   group = max(8, batch // 16) if group is None else int(group)
   group = min(group, batch)
   return _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record)
+
+
+def _cast(tree, dtype):
+  """Floating leaves to the plant's dtype, so float64 gains cannot promote a float32 loop."""
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x),
+                                                                         jnp.floating) else x,
+                      tree)
 
 
 class ClosedLoopState(NamedTuple):

@@ -47,6 +47,9 @@ class SimulateConfig:
   swing: float = 0.5                  # s
   double_support: float = 0.5         # s
   final_double_support: float = 1.0   # s
+  preview: float = 0.0        # share of the DOB estimate the step QP assumes lasts the swing
+                              #   (0: the paper's QP)
+  plan_margin: float = 0.005  # m, CMP box shrink the QP plans with (ours)
 
 
 def _number(name, value, positive=False, nonnegative=False):
@@ -105,7 +108,7 @@ def _check_model(model):
 
 
 def build(config: SimulateConfig):
-  """The validated (plant, controller params, scenario, pushes (P, 4)); ValueError names a bad key."""
+  """Validated (plant, controller params, scenario, pushes (P, 4)); ValueError names a bad key."""
   import jax.numpy as jnp
 
   from dcmjax import controller
@@ -133,9 +136,9 @@ def build(config: SimulateConfig):
     vectors[name] = [_number(f"{name}[{i}]", v) for i, v in enumerate(value)]
   timing = [_number(name, getattr(config, name), positive=True)
             for name in ("swing", "double_support", "final_double_support")]
-  params = controller.default_params(
-      dtype=jnp.float32, trigger_margin=_number("trigger_margin", config.trigger_margin),
-      **vectors)
+  scalars = {name: _number(name, getattr(config, name))
+             for name in ("trigger_margin", "preview", "plan_margin")}
+  params = controller.default_params(dtype=jnp.float32, **scalars, **vectors)
   params = params._replace(timing=type(params.timing)(*[jnp.asarray(t, jnp.float32)
                                                         for t in timing]))
   controller.check_params(params)
@@ -146,7 +149,7 @@ def build(config: SimulateConfig):
 
 
 def simulate(config: SimulateConfig):
-  """Runs the scenario; returns (outcome, series) as numpy: the Outcome's fields and the Record's."""
+  """Runs the scenario; returns (outcome, series): the Outcome's and the Record's fields, numpy."""
   import jax
   import jax.numpy as jnp
 
@@ -238,7 +241,7 @@ def run(config: SimulateConfig, out_dir: str | None):
       json.dump(data, f, allow_nan=False)
     foot = np.asarray(plant.foot)
     _figure(config, outcome, series, foot, rollout.REASONS, os.path.join(out_dir, "simulate.png"))
-    _dob_figure(config, series, np.asarray(params.dob.deadband, float),
+    _dob_figure(config, outcome, series, np.asarray(params.dob.deadband, float),
                 os.path.join(out_dir, "dob.png"))
     print(f"wrote {out_dir}/simulate.json, {out_dir}/simulate.png and {out_dir}/dob.png")
   return outcome, series
@@ -335,7 +338,7 @@ def _figure(config, outcome, series, foot, reasons, path):
   plt.close(fig)
 
 
-def _dob_figure(config, series, deadband, path):
+def _dob_figure(config, outcome, series, deadband, path):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt

@@ -1,0 +1,127 @@
+"""Capture maps: against capturability theory, the .npz contract, resuming, bad input."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from dcmjax import capture, cli, rollout
+
+REACH = {"Q": (0.001, 0.001), "R": (0.001, 0.001), "C": (10.0, 10.0)}
+DCM_GRID = dict(space="dcm", directions=8, offset=(0.0, 0.4, 41), horizon=3.0, max_steps=1)
+
+
+@pytest.fixture(scope="module")
+def dcm_maps(tmp_path_factory):
+  """The Koolen setting with weights for reach, and with the paper's weights (one compile)."""
+  out = tmp_path_factory.mktemp("dcm")
+  reach = capture.CaptureConfig(**DCM_GRID, **REACH)
+  paper = capture.CaptureConfig(**DCM_GRID)
+  return (capture.run(reach, str(out / "reach.npz"), progress=False),
+          capture.run(paper, str(out / "paper.npz"), progress=False), out)
+
+
+def reach_per_direction(result):
+  """The first offset that fails, per direction (the recovered set's radius)."""
+  offsets, recovered = result["offset"], result["recovered"]
+  return np.array([offsets[np.argmin(r)] if not r.all() else np.inf for r in recovered])
+
+
+def test_one_step_map_stays_inside_the_analytic_region_and_fills_it(dcm_maps):
+  reach, paper, _ = dcm_maps
+  cell = reach["offset"][1] - reach["offset"][0]
+  bound = reach["analytic_offset"]
+  for result in (reach, paper):
+    # Nothing beyond the 1-step region (one grid cell of slack): a broken
+    # constraint would show here.
+    for j, row in enumerate(result["recovered"]):
+      assert np.all(result["offset"][row] <= bound[j] + cell), np.degrees(result["direction"][j])
+  # Weights for reach: the recovered set covers ≥ 90% of the region along every direction.
+  coverage = reach_per_direction(reach) / bound
+  assert np.all(coverage >= 0.9), coverage
+  # The region is no smaller than the 0-step one, which needs no step.
+  assert np.all(bound >= reach["analytic_zero_step"] - 1e-12)
+
+
+def test_paper_weights_coverage_is_reported(dcm_maps, capsys):
+  _, paper, _ = dcm_maps
+  coverage = reach_per_direction(paper) / paper["analytic_offset"]
+  with capsys.disabled():
+    print("\ncoverage of the 1-step region with the paper's weights, per direction:",
+          dict(zip(np.round(np.degrees(paper["direction"])).astype(int).tolist(),
+                   np.round(coverage, 2).tolist())))
+  assert np.all(coverage > 0)  # at least the origin is recovered everywhere
+
+
+def test_npz_schema(dcm_maps):
+  reach, _, out = dcm_maps
+  data = np.load(out / "reach.npz")
+  assert data["direction"].shape == (8,)
+  assert data["offset"].shape == (41,)
+  assert data["recovered"].shape == (8, 41) and data["recovered"].dtype == bool
+  for name in ("reason", "fall_time", "time_to_rest", "peak_dcm_error", "steps"):
+    assert data[name].shape == (8, 41), name
+  assert data["step_pos"].shape == (8, 41, 1, 2)
+  assert data["analytic_offset"].shape == (8,)
+  assert list(data["reason_names"]) == list(rollout.REASONS)
+  config = json.loads(str(data["config"]))
+  for key in ("omega", "swing_time", "stance", "corners", "other_foot_corners", "cmp_offset_max",
+              "step_min", "step_max", "Q", "R", "C", "dt", "horizon", "trigger_margin", "gains"):
+    assert key in config, key
+  assert np.asarray(config["corners"]).shape == (4, 2)
+  assert (out / "reach.png").stat().st_size > 10_000
+
+
+def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
+  config = capture.CaptureConfig(directions=4, magnitude=(100.0, 300.0, 3), horizon=1.0, chunk=4)
+  whole = capture.run(config, str(tmp_path / "whole.npz"), progress=False)
+  calls = {"n": 0}
+  real = rollout.rollout
+
+  def interrupted(*args, **kwargs):
+    calls["n"] += 1
+    if calls["n"] == 2:
+      raise KeyboardInterrupt
+    return real(*args, **kwargs)
+
+  monkeypatch.setattr(rollout, "rollout", interrupted)
+  with pytest.raises(KeyboardInterrupt):
+    capture.run(config, str(tmp_path / "part.npz"), progress=False)
+  assert sorted(os.listdir(tmp_path / "part.npz.chunks")) == ["chunk_00000.npz", "manifest.json"]
+  monkeypatch.setattr(rollout, "rollout", real)
+  resumed = capture.run(config, str(tmp_path / "part.npz"), progress=False)
+  for key, value in whole.items():
+    np.testing.assert_array_equal(resumed[key], value, err_msg=key)
+  # A different config cannot reuse those chunks.
+  with pytest.raises(ValueError, match="different config"):
+    capture.run(capture.CaptureConfig(directions=4, magnitude=(100.0, 300.0, 3), horizon=2.0,
+                                      chunk=4), str(tmp_path / "part.npz"), progress=False)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--model", "humanoid"], "model"),
+    (["--magnitude", "-10", "100", "5"], "magnitude"),
+    (["--magnitude", "0", "100", "0"], "magnitude"),
+    (["--directions", "0"], "directions"),
+    (["--duration", "0"], "duration"),
+    (["--config", "/nonexistent.json"], "cannot read"),
+])
+def test_capture_cli_rejects_bad_input(args, message, tmp_path, capsys):
+  assert cli.main(["capture", "--out", str(tmp_path / "m.npz"), *args]) == 2
+  assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("config, message", [
+    ({"corners": [[0.1, -0.026], [0.1, -0.126], [-0.1, -0.126], [-0.1, -0.026]]}, "clockwise"),
+    ({"other_foot_corners": [[-0.1, 0.0], [0.1, 0.0], [0.1, 0.2], [-0.1, 0.2]]}, "translated"),
+    ({"stance": [1.0, 1.0]}, "stance"),
+    ({"gains": {"k_xi": [2.0, 2.0, 7.5]}}, "gains"),
+    ({"Q": [-1.0, 0.0]}, "Q"),
+    ({"bogus": 1}, "unknown config key"),
+])
+def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
+  path = tmp_path / "c.json"
+  path.write_text(json.dumps(config))
+  assert cli.main(["capture", "--config", str(path), "--out", str(tmp_path / "m.npz")]) == 2
+  assert message in capsys.readouterr().err

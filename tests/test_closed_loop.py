@@ -1,0 +1,184 @@
+"""The reduced-order plant and the closed loop, against geometry, closed forms and capturability."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcmjax import capturability, controller, polygon, rollout
+from envs import lip, push
+
+PLANT = lip.default_params()
+PARAMS = controller.default_params()
+
+
+def stack(scenarios):
+  return jax.tree.map(lambda *x: jnp.stack(x), *scenarios)
+
+
+def pushes(magnitudes, directions, onset=0.1, duration=0.25):
+  """Quiet-stance scenarios, one push each."""
+  return stack([lip.quiet_stance(push.push(m, d, onset, duration))
+                for m, d in zip(magnitudes, directions)])
+
+
+# --- the plant -------------------------------------------------------------------
+
+def test_double_support_polygon_is_the_hull_of_both_feet():
+  rng = np.random.default_rng(0)
+  foot = jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1))
+  for _ in range(20):
+    feet = jnp.asarray(rng.uniform(-0.4, 0.4, (2, 2)))
+    support = lip.support_polygon(foot, feet, jnp.array([True, True]))
+    hull = jnp.asarray(capturability.convex_hull(np.concatenate([foot + feet[0], foot + feet[1]])))
+    for point in rng.uniform(-0.7, 0.7, (20, 2)):
+      point = jnp.asarray(point)
+      np.testing.assert_allclose(polygon.project(point, support), polygon.project(point, hull),
+                                 atol=1e-12)
+      np.testing.assert_allclose(polygon.signed_distance(point, support),
+                                 polygon.signed_distance(point, hull), atol=1e-12)
+      # edge_distance: equal inside, a lower bound outside.
+      e, s = polygon.edge_distance(point, support), polygon.signed_distance(point, hull)
+      assert (e <= 0) == (s <= 0)
+      assert e <= s + 1e-12 if s > 0 else abs(e - s) < 1e-12
+  single = lip.support_polygon(foot, feet, jnp.array([False, True]))
+  np.testing.assert_allclose(np.unique(np.asarray(single), axis=0),
+                             np.unique(np.asarray(foot + feet[1]), axis=0))
+
+
+def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
+  env = lip.LipEnv(lip.default_params(dtype=jnp.float64))
+  scenario = lip.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
+  state = env.reset(jax.random.key(0), scenario._replace(com_vel=jnp.array([0.1, 0.0])))
+  command = lip.Command(cop=jnp.array([0.02, -0.05]), cmp=jnp.array([0.05, -0.05]),
+                        contact=jnp.array([True, False]), footstep=jnp.zeros(2))
+  new = env.step(state, command)
+  p = env.params
+  force = push.force(scenario.push, 0.0)[:2]
+  com, vel, ldot = lip.lip_step(state.obs.com[:2], state.obs.com_vel[:2], command.cmp,
+                                force, p.omega, p.mass, p.dt)
+  np.testing.assert_allclose(new.metrics["cop"], command.cop, atol=1e-12)
+  np.testing.assert_allclose(new.obs.com[:2], com, atol=1e-12)
+  np.testing.assert_allclose(new.obs.com_vel[:2], vel, atol=1e-12)
+  np.testing.assert_allclose(new.obs.ldot[:2], ldot, atol=1e-9)
+  # The right foot alone holds the CoP; a foot coming down lands at the footstep.
+  far = env.step(state, command._replace(cop=jnp.array([0.0, 0.3]), cmp=jnp.array([0.0, 0.3])))
+  np.testing.assert_allclose(far.metrics["cop"], [0.0, -0.026], atol=1e-12)
+  np.testing.assert_allclose(far.metrics["cmp"], [0.0, 0.024], atol=1e-12)
+  landed = env.step(new, command._replace(contact=jnp.array([True, True]),
+                                          footstep=jnp.array([0.3, 0.1])))
+  np.testing.assert_allclose(landed.obs.feet[1], [0.3, 0.1])
+  np.testing.assert_allclose(landed.obs.feet[0], state.obs.feet[0])
+
+
+def test_ldot_noise_has_the_configured_std():
+  env = lip.LipEnv(lip.default_params(ldot_noise=(4.0, 2.0, 0.0)))
+  scenario = lip.quiet_stance(push.push(0.0, 0.0))
+  states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 4000), scenario)
+  command = lip.Command(jnp.zeros(2), jnp.zeros(2), jnp.array([True, True]), jnp.zeros(2))
+  new = jax.vmap(env.step, (0, None))(states, command)
+  std = np.std(np.asarray(new.obs.ldot), axis=0)
+  np.testing.assert_allclose(std, [4.0, 2.0, 0.0], rtol=0.06, atol=1e-6)
+
+
+# --- the closed loop ---------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def push_sweep():
+  """One compiled rollout of 8 pushes along +x with steps turned off (a huge margin)."""
+  bound = capture_free_bound()
+  magnitudes = np.concatenate([bound * np.array([0.5, 0.8, 1.02, 1.2, 1.5]), [0.0, 30.0]])
+  no_steps = PARAMS._replace(trigger_margin=jnp.float32(10.0))
+  out, rec = rollout.rollout(PLANT, no_steps, pushes(magnitudes, np.zeros(7)), 4.0, record=True)
+  return magnitudes, bound, out, rec
+
+
+def capture_free_bound():
+  """The largest +x push (0.25 s) any CMP history can hold without a step, the CMP at the
+  limit from the onset: F = m ω² h / (1 − e^{−ωτ}), h = 0.1 m (toe) + 0.05 m (CMP box)."""
+  omega, mass = float(PLANT.omega), float(PLANT.mass)
+  return mass * omega**2 * 0.15 / (1.0 - np.exp(-omega * 0.25))
+
+
+def test_pushes_without_steps_follow_the_analytic_bound(push_sweep):
+  magnitudes, bound, out, _ = push_sweep
+  recovered = np.asarray(out.recovered)
+  # The bound is for a CMP at its limit from the push's onset: the PI law and
+  # the DOB take tens of ms to get there, so they hold less, never more.
+  np.testing.assert_array_equal(recovered[:2], True)
+  np.testing.assert_array_equal(recovered[2:5], False)
+  assert np.all(np.asarray(out.steps) == 0)
+
+
+def test_quiet_standing_stays_put_and_the_dob_sees_the_push(push_sweep):
+  magnitudes, _, out, rec = push_sweep
+  assert bool(out.recovered[5]) and float(out.time_to_rest[5]) <= 0.01
+  np.testing.assert_allclose(np.asarray(rec.xi[5, :, :2]), 0.0, atol=1e-6)
+  # Push of 30 N for 0.25 s: the DOB's filtered estimate reaches it (5 Hz, 32 ms time constant).
+  t = np.asarray(rec.t[6])
+  during = (t > 0.25) & (t < 0.35)
+  np.testing.assert_allclose(np.asarray(rec.disturbance[6, during, 0]), 30.0, rtol=0.03)
+  np.testing.assert_allclose(np.asarray(rec.push[6, during, 0]), 30.0)
+
+
+def test_rollout_matches_the_per_scenario_closed_loop():
+  """The batched rollout (QPs gathered) gives what the vmapped ClosedLoop (lax.cond) gives."""
+  scen = pushes([0.0, 150.0, 230.0, 260.0, 180.0], [0.0, 0.0, 0.4, np.pi, -2.0])
+  horizon = 3.0
+  out, _ = rollout.rollout(PLANT, PARAMS, scen, horizon, group=2)
+  loop = rollout.ClosedLoop(PLANT, PARAMS)
+  steps = int(round(horizon / float(PLANT.dt)))
+
+  @jax.jit
+  def run(scen):
+    state = jax.vmap(loop.reset)(jax.vmap(jax.random.key)(jnp.arange(5)), scen)
+    state = jax.lax.fori_loop(0, steps, lambda _, s: jax.vmap(loop.step)(s), state)
+    return jax.vmap(loop.outcome)(state)
+
+  ref = run(scen)
+  assert np.asarray(ref.steps).sum() >= 3  # steps were taken
+  for name, a, b in zip(out._fields, out, ref):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, err_msg=name)
+
+
+def test_lateral_push_picks_the_inward_right_step():
+  """Paper Sec. V-B.2: 120 N forward + 110 N left; the right foot steps forward and inward.
+
+  Like THOR, which limits angular momentum, a small CMP box and no DOB make it step.
+  """
+  plant = lip.default_params(cmp_offset_max=(0.02, 0.02))
+  params = PARAMS._replace(dob=PARAMS.dob._replace(k_d=jnp.zeros(3, jnp.float32)))
+  both = push.make_schedule([120.0, 110.0], [0.0, np.pi / 2], [0.1, 0.1], [0.25, 0.25])
+  out, _ = rollout.rollout(plant, params, stack([lip.quiet_stance(both)]), 4.0)
+  assert bool(out.recovered[0])
+  assert int(out.step_foot[0, 0]) == lip.RIGHT
+  x, y = np.asarray(out.step_pos[0, 0])
+  assert x > 0.15 and -0.076 < y < 0.0
+
+
+def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
+  scen = pushes([0.0, 900.0], [0.0, 1.0], duration=0.5)
+  scen = scen._replace(com_vel=scen.com_vel.at[0].set(jnp.nan))
+  out, rec = rollout.rollout(PLANT, PARAMS, scen, 2.0, record=True)
+  assert not np.any(np.asarray(out.recovered))
+  assert rollout.REASONS[int(out.reason[0])] == "nan"
+  assert rollout.REASONS[int(out.reason[1])] in ("diverged", "step_limit")
+  for name, value in out._asdict().items():
+    if name not in ("fall_time", "time_to_rest"):
+      assert np.all(np.isfinite(np.asarray(value))), name
+  assert np.all(np.isfinite(np.asarray(rec.com[1])))
+
+
+def test_bad_rollout_input():
+  with pytest.raises(ValueError, match="horizon"):
+    rollout.rollout(PLANT, PARAMS, pushes([1.0], [0.0]), 0.0)
+  with pytest.raises(ValueError, match="max_steps"):
+    rollout.rollout(PLANT, PARAMS, pushes([1.0], [0.0]), 1.0, max_steps=0)
+  with pytest.raises(ValueError, match="empty"):
+    rollout.rollout(PLANT, PARAMS, jax.tree.map(lambda x: x[:0], pushes([1.0], [0.0])), 1.0)
+  with pytest.raises(ValueError, match="step_min"):
+    controller.check_params(PARAMS._replace(step_min=jnp.array([0.0, 0.7])))
+  with pytest.raises(ValueError, match="Q"):
+    controller.check_params(PARAMS._replace(Q=jnp.array([-1.0, 0.0])))
+  with pytest.raises(ValueError, match="foot_width"):
+    lip.default_params(foot_width=0.0)
