@@ -330,7 +330,7 @@ def main():
   print("| role | batch | horizon (s) | control steps | scenario-steps per call "
         "| full: first call (s) | full: compile ≈ (s) | full: median (s) | repeats "
         "| full (scenario-steps/s) | bare (scenario-steps/s) | full / bare "
-        "| bare, batch-major (scenario-steps/s) | recovered | "
+        "| bare, batch-major (scenario-steps/s) | recovered (fraction) | "
         + " | ".join(rollout.REASONS) + " |")
   print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
         + "---:|" * len(rollout.REASONS))
@@ -404,6 +404,7 @@ def plot(args, results, batches, horizons):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+  import matplotlib.ticker
 
   fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
   rows = [results[(b, args.horizon)] for b in batches]
@@ -421,6 +422,8 @@ def plot(args, results, batches, horizons):
   hx = [r["horizon"] for r in hrows]
   ax2.loglog(hx, [r["median"] for r in hrows], "o-", label="full stack (rollout)")
   ax2.loglog(hx, [r["b_median"] for r in hrows], "s--", label="bare loop")
+  ax2.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+  ax2.set_xticks(hx, [f"{h:g}" for h in hx])
   ax2.set_xlabel("horizon (s)")
   ax2.set_ylabel("wall time per call (s)")
   ax2.set_title(f"wall time vs horizon, batch {args.sweep_batch:,}")

@@ -206,7 +206,7 @@ def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
   # The reference: the step's trajectory, or rest at the support's centre.
   tau = obs.t - state.start
   sample = trajectory.sample(state.traj, tau)
-  centre = jnp.concatenate([jnp.mean(obs.feet, axis=0), plant.height[None]])
+  centre = jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), plant.height[None]])
   xi_ref = jnp.where(state.stepping, sample.xi, centre)
   xi_dot_ref = jnp.where(state.stepping, sample.xi_dot, 0.0)
   ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, jnp.zeros((), omega.dtype))

@@ -17,8 +17,31 @@ def _cross(u, v):
   return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
+def _dot(u, v):
+  return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
 def _edges(corners):
   return corners, jnp.roll(corners, -1, axis=-2) - corners
+
+
+# The functions below loop over the (static) corners in Python: N small
+# elementwise steps fuse into one kernel, where reductions over a trailing
+# axis of 2 or N run as separate, slow kernels on XLA:CPU under vmap.
+
+def _each_edge(corners):
+  """(start, edge, |edge|²) of each edge, as (2,)-vector slices of the corners."""
+  n = corners.shape[-2]
+  for i in range(n):
+    start = corners[..., i, :]
+    edge = corners[..., (i + 1) % n, :] - start
+    yield start, edge, _dot(edge, edge)
+
+
+def _foot(point, start, edge, len2):
+  """The nearest point of one edge to `point`."""
+  t = jnp.clip(_dot(point - start, edge) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+  return start + t[..., None] * edge
 
 
 def nearest_edge(point, corners, metric=None):
@@ -26,15 +49,15 @@ def nearest_edge(point, corners, metric=None):
   if metric is not None:
     scale = jnp.sqrt(metric)
     return nearest_edge(point * scale, corners * scale)
-  start, edge = _edges(corners)
-  rel = point - start
-  len2 = jnp.sum(edge * edge, axis=-1)
-  t = jnp.clip(jnp.sum(rel * edge, axis=-1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-  foot = start + t[:, None] * edge
-  dist = jnp.sum((point - foot) ** 2, axis=-1)
-  # Among equally near feet (a vertex), prefer the edge that sees the point.
-  facing = _cross(edge, rel) < 0
-  return jnp.argmin(jnp.where(len2 > 0, dist * jnp.where(facing, 1.0, 1.0 + 1e-6), jnp.inf))
+  best, index = jnp.inf, jnp.zeros((), jnp.int32)
+  for i, (start, edge, len2) in enumerate(_each_edge(corners)):
+    offset = point - _foot(point, start, edge, len2)
+    # Among equally near feet (a vertex), prefer the edge that sees the point.
+    facing = _cross(edge, point - start) < 0
+    d2 = jnp.where(len2 > 0, _dot(offset, offset) * jnp.where(facing, 1.0, 1.0 + 1e-6), jnp.inf)
+    index = jnp.where(d2 < best, i, index)
+    best = jnp.minimum(d2, best)
+  return index
 
 
 def project(point, corners, metric=None):
@@ -53,27 +76,30 @@ def project(point, corners, metric=None):
   if metric is not None:
     scale = jnp.sqrt(metric)
     return project(point * scale, corners * scale) / scale
-  start, edge = _edges(corners)
-  rel = point - start
-  inside = jnp.all(_cross(edge, rel) >= 0.0)
-  len2 = jnp.sum(edge * edge, axis=-1)
-  t = jnp.clip(jnp.sum(rel * edge, axis=-1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-  foot = start + t[:, None] * edge
-  nearest = foot[jnp.argmin(jnp.sum((point - foot) ** 2, axis=-1))]
+  inside, best, nearest = True, jnp.inf, point
+  for start, edge, len2 in _each_edge(corners):
+    inside = inside & (_cross(edge, point - start) >= 0.0)
+    foot = _foot(point, start, edge, len2)
+    d2 = _dot(point - foot, point - foot)
+    nearest = jnp.where((d2 < best)[..., None], foot, nearest)
+    best = jnp.minimum(d2, best)
   return jnp.where(inside, point, nearest)
+
+
+def _line_distances(point, corners):
+  """(real, distance) per edge: the signed distance from its line, > 0 on the inner side."""
+  for start, edge, len2 in _each_edge(corners):
+    length = jnp.sqrt(len2)
+    yield len2 > 0, _cross(edge, point - start) / jnp.where(len2 > 0, length, 1.0)
 
 
 def signed_distance(point, corners):
   """Distance from `point` to the polygon, m: > 0 outside, < 0 inside."""
-  start, edge = _edges(corners)
-  rel = point - start
-  length = jnp.sqrt(jnp.sum(edge * edge, axis=-1))
-  real = length > 0
-  # Inside: the smallest distance to an edge's supporting line.
-  line = _cross(edge, rel) / jnp.where(real, length, 1.0)
-  depth = jnp.min(jnp.where(real, line, jnp.inf))
-  outside = jnp.linalg.norm(point - project(point, corners))
-  return jnp.where(depth >= 0.0, -depth, outside)
+  depth = jnp.inf  # inside: the smallest distance to an edge's supporting line
+  for real, line in _line_distances(point, corners):
+    depth = jnp.minimum(depth, jnp.where(real, line, jnp.inf))
+  offset = point - project(point, corners)
+  return jnp.where(depth >= 0.0, -depth, jnp.sqrt(_dot(offset, offset)))
 
 
 def edge_distance(point, corners):
@@ -82,11 +108,10 @@ def edge_distance(point, corners):
   Outside it is a lower bound on the distance (exact where the nearest point
   lies on an edge), and cheaper than `signed_distance`: no projection.
   """
-  start, edge = _edges(corners)
-  length = jnp.sqrt(jnp.sum(edge * edge, axis=-1))
-  real = length > 0
-  line = -_cross(edge, point - start) / jnp.where(real, length, 1.0)
-  return jnp.max(jnp.where(real, line, -jnp.inf))
+  beyond = -jnp.inf
+  for real, line in _line_distances(point, corners):
+    beyond = jnp.maximum(beyond, jnp.where(real, -line, -jnp.inf))
+  return beyond
 
 
 def cop_weights(point, corners):

@@ -155,7 +155,8 @@ def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, re
   def body(carry, _):
     env_state, ctrl_state, mon = carry
     obs = env_state.obs
-    request = batched(controller.needs_step, 0, 0)(plant, params, ctrl_state, obs)
+    # A fallen rollout is frozen: it asks for no more steps.
+    request = batched(controller.needs_step, 0, 0)(plant, params, ctrl_state, obs) & ~mon.fell
     started = _where_requested(begin, request, (ctrl_state, obs), group)
     new_ctrl, command = batched(controller.finish, 0, 0)(plant, params, started, obs)
     new_env = jax.vmap(env.step)(env_state, command)
