@@ -223,7 +223,7 @@ def _scenarios(config: CaptureConfig, flat: dict) -> lip.Scenario:
     step_now = np.ones(n, bool)
   f = lambda x: jnp.asarray(x, jnp.float32)
   return lip.Scenario(jax.tree.map(f, pushes), f(feet), jnp.asarray(contact), f(com), f(vel),
-                      jnp.asarray(step_now), jnp.zeros(n, jnp.int32))
+                      jnp.zeros(n, jnp.float32), jnp.asarray(step_now), jnp.zeros(n, jnp.int32))
 
 
 def _chunk_size(config: CaptureConfig, total: int) -> int:

@@ -106,6 +106,11 @@ class ControllerState(NamedTuple):
   xi_ref: jax.Array     # (3,) the last DCM reference, m
 
 
+def observed_omega(obs: Observation):
+  """ω and ω̇ (Eq. 1) from the observed CoM height above the ground, 1/s and 1/s²."""
+  return dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+
+
 def init(plant: LipParams, params: ControllerParams, obs: Observation, step_now, stance,
          max_steps: int) -> ControllerState:
   """The state at t = 0; with `step_now` a step on `stance` starts at the first control step."""
@@ -113,7 +118,7 @@ def init(plant: LipParams, params: ControllerParams, obs: Observation, step_now,
   # A placeholder trajectory (unused until a step starts): a plan at the CoM.
   still = step.StepPlan(*[obs.com[:2]] * 5, *[jnp.zeros((), dtype)] * 2, jnp.asarray(False),
                         jnp.zeros(plant.foot.shape[0], dtype))
-  traj = trajectory.plan_trajectory(still, obs.com, obs.com, plant.omega, obs.com[:2],
+  traj = trajectory.plan_trajectory(still, obs.com, obs.com, observed_omega(obs)[0], obs.com[:2],
                                     plant.height, params.timing)
   no = jnp.asarray(False)
   return ControllerState(
@@ -133,14 +138,15 @@ def problems(plant: LipParams, params: ControllerParams, state: ControllerState,
   a constant disturbance, shifting ξ0 by δ shifts ξ_f by δ).
   """
   disturbance = tracking.dob_estimate(params.dob, state.tracker.dob)
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega) + (
-      params.preview * disturbance / (plant.mass * plant.omega**2))
+  omega, _ = observed_omega(obs)
+  xi = dcm.dcm(obs.com, obs.com_vel, omega) + (
+      params.preview * disturbance / (plant.mass * omega**2))
   mirror = jnp.array([1.0, -1.0], xi.dtype)
   lo = jnp.stack([params.step_min, jnp.minimum(params.step_min * mirror, params.step_max * mirror)])
   hi = jnp.stack([params.step_max, jnp.maximum(params.step_min * mirror, params.step_max * mirror)])
   two = lambda x: jnp.broadcast_to(x, (2,) + jnp.shape(x))
   return step.StepProblem(
-      xi0=two(xi[:2]), omega=two(plant.omega), swing_time=two(params.timing.swing),
+      xi0=two(xi[:2]), omega=two(omega), swing_time=two(params.timing.swing),
       stance=obs.feet, corners=plant.foot[None] + obs.feet[:, None],
       cmp_offset_max=two(jnp.maximum(plant.cmp_offset_max - params.plan_margin, 0.0)),
       step_min=lo, step_max=hi,
@@ -158,7 +164,7 @@ def needs_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   outside polygon ⊕ CMP box: the DCM's offset from its projection on the
   polygon exceeds cmp_offset_max + margin on an axis.
   """
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)[:2]
+  xi = dcm.dcm(obs.com, obs.com_vel, observed_omega(obs)[0])[:2]
   support = support_polygon(plant.foot, obs.feet, obs.contact)
   offset = xi - polygon.project(xi, support)
   margin = params.trigger_margin
@@ -182,8 +188,9 @@ def begin_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   max_steps = state.step_foot.shape[0]
   start = feasible & (state.steps < max_steps)
   plan = jax.tree.map(lambda x: x[stance], plans)
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
-  traj = trajectory.plan_trajectory(plan, xi, obs.com, plant.omega, obs.feet[stance],
+  omega, _ = observed_omega(obs)
+  xi = dcm.dcm(obs.com, obs.com_vel, omega)
+  traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[stance],
                                     plant.height, params.timing)
   log = (jnp.arange(max_steps) == state.steps) & start
   pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(start, a, b), new, old)
@@ -202,14 +209,14 @@ def begin_step(plant: LipParams, params: ControllerParams, state: ControllerStat
 def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
            obs: Observation):
   """Tracks the reference (Eq. 5–9); returns (state, command)."""
-  omega = plant.omega
+  omega, omega_dot = observed_omega(obs)
   # The reference: the step's trajectory, or rest at the support's centre.
   tau = obs.t - state.start
   sample = trajectory.sample(state.traj, tau)
   centre = jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), plant.height[None]])
   xi_ref = jnp.where(state.stepping, sample.xi, centre)
   xi_dot_ref = jnp.where(state.stepping, sample.xi_dot, 0.0)
-  ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, jnp.zeros((), omega.dtype))
+  ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, omega_dot)
   out, tracker = tracking.track(params.gains, params.dob, state.tracker, obs.com, obs.com_vel,
                                 ref, plant.mass, obs.ldot, plant.dt)
   swinging = state.stepping & (tau < params.timing.swing)
@@ -220,8 +227,10 @@ def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
   feet = jnp.where((contact & ~obs.contact)[:, None], state.footstep, obs.feet)
   support = support_polygon(plant.foot, feet, contact)
   cop, cmp = apply_limits(out.vrp[:2], out.vrp[:2], support, plant.cmp_offset_max)
-  realised = dcm.momentum_rate(obs.com, jnp.concatenate([cmp, out.vrp[2:]]), omega, plant.mass)
-  command = Command(cop=cop, cmp=cmp, contact=contact, footstep=state.footstep)
+  realised = dcm.momentum_rate(obs.com, jnp.concatenate([cmp, out.vrp[2:]]), omega, plant.mass,
+                               omega_dot)
+  command = Command(cop=cop, cmp=cmp, vrp_z=out.vrp[2], contact=contact,
+                    footstep=state.footstep)
   return state._replace(tracker=tracker._replace(commanded=realised), xi_ref=xi_ref), command
 
 

@@ -71,7 +71,7 @@ def _monitor_init(dtype):
 def _check(plant, limits, ctrl_before, env_before, mon, ctrl, env):
   """The monitor after one control step; a rollout that falls keeps its last observation."""
   obs = env.obs
-  xi = dcm.dcm(obs.com, obs.com_vel, plant.omega)
+  xi = dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0])
   finite = jnp.all(jnp.isfinite(obs.com)) & jnp.all(jnp.isfinite(obs.com_vel))
   support = env.info["support"]
   beyond = polygon.edge_distance(xi[:2], support)
@@ -136,7 +136,8 @@ class Record(NamedTuple):
 
 def _record(plant, env_state, ctrl_state, command):
   obs = env_state.obs
-  return Record(obs.t, obs.com, obs.com_vel, dcm.dcm(obs.com, obs.com_vel, plant.omega),
+  return Record(obs.t, obs.com, obs.com_vel,
+                dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0]),
                 ctrl_state.xi_ref, command.cmp, env_state.metrics["cop"],
                 env_state.metrics["cmp"], ctrl_state.tracker.dob.filtered,
                 env_state.metrics["push"], obs.feet, obs.contact)

@@ -1,15 +1,21 @@
-"""The reduced-order plant: a point mass at constant height under the LIP/DCM dynamics.
+"""The reduced-order plant: a 3D point mass under the DCM dynamics, ω time-varying.
 
-Horizontal dynamics (Eq. 2–4 with constant ω): ẍ = ω²(x − r_cmp) + F/m, with
-F the external push. Over one control step the CMP and the push are held, so
-with the effective VRP r = r_cmp − F/(m ω²) the DCM ξ = x + ẋ/ω and its
-convergent twin ζ = x − ẋ/ω evolve in closed form:
+Dynamics (Eq. 1, 2, 6): ẍ = (ω² − ω̇)(x − r_vrp) + F/m in x, y and z, with
+ω = √(g/z) and ω̇ = −½ω ż/z from the CoM height z above the ground, r_vrp =
+(CMP x-y, VRP z) and F the external push. With the VRP's z at the CoM height
+z stays constant and this is the linear inverted pendulum with constant ω;
+otherwise ω varies (the time-varying ω form).
 
-    ξ(t) = e^{ωt}(ξ0 − r) + r,   ζ(t) = e^{−ωt}(ζ0 − r) + r,
+Over one control step the VRP and the push are held, and so is κ = √(ω² − ω̇)
+of the step's start. With the effective VRP r = r_vrp − F/(m κ²) the DCM-like
+ξ = x + ẋ/κ and its convergent twin ζ = x − ẋ/κ evolve in closed form,
 
-which makes the step exact for any dt. Positions m, velocities m/s, mass kg,
-forces N, time s. The CoP is held in the support polygon and the CMP − CoP
-offset (angular momentum) is bounded by `apply_limits`.
+    ξ(t) = e^{κt}(ξ0 − r) + r,   ζ(t) = e^{−κt}(ζ0 − r) + r,
+
+exact for any dt at constant height, and first-order accurate in dt while the
+height moves. Positions m, velocities m/s, mass kg, forces N, time s. The
+CoP is held in the support polygon and the CMP − CoP offset (angular
+momentum) is bounded by `apply_limits`.
 
 The environment (`LipEnv`): two feet, translates of one convex polygon, each
 in contact or not; the CoP stays in the support polygon (the stance foot, or
@@ -21,8 +27,8 @@ a per-axis box. One control step (`LipEnv.step`), of dt:
      not matter to a point mass);
   2. the commanded CoP is projected on the support polygon and the CMP held
      within the box around it (`apply_limits`);
-  3. the CoM moves exactly under that CMP and the push (`lip_step`); the CoM
-     height is constant, so ω is;
+  3. the CoM moves under that CMP, the command's VRP height and the push
+     (`lip_step` with κ);
   4. the observation gets the measured momentum rate l̇ = m ẍ at the start of
      the step, plus optional Gaussian noise.
 """
@@ -38,13 +44,16 @@ from envs import push as push_lib
 
 
 def lip_step(com, com_vel, cmp, push_force, omega, mass, dt):
-  """Advances the x-y CoM state by dt under a held CMP and push, exactly.
+  """Advances the CoM state by dt under a held CMP (or VRP) and push, exactly.
+
+  Works on any number of axes: (2,) for x-y, (3,) with the VRP's z.
 
   Args:
-    com, com_vel: (2,) x-y CoM position (m) and velocity (m/s).
-    cmp: (2,) the applied CMP, m.
-    push_force: (2,) the external horizontal force, N.
-    omega: () 1/s; mass: () kg; dt: () s.
+    com, com_vel: CoM position (m) and velocity (m/s).
+    cmp: the applied CMP or VRP, m.
+    push_force: the external force, N.
+    omega: () the pendulum's rate, 1/s (√(ω² − ω̇) in the time-varying form); mass: () kg;
+      dt: () s.
 
   Returns:
     (com, com_vel, ldot): the new state and the momentum rate m ẍ (2,) N at
@@ -115,8 +124,9 @@ class Scenario(NamedTuple):
   push: push_lib.PushSchedule  # (P,) pushes on the CoM
   feet: jax.Array      # (2, 2) right, left foot reference points, m
   contact: jax.Array   # (2,) bool, feet on the ground at t = 0
-  com: jax.Array       # (2,) initial CoM x-y, m (z is the height)
+  com: jax.Array       # (2,) initial CoM x-y, m
   com_vel: jax.Array   # (2,) initial CoM velocity, m/s
+  dz: jax.Array        # () initial CoM height minus the plant's height, m
   step_now: jax.Array  # () bool: start a step at t = 0 ...
   stance: jax.Array    # () int32: ... on this foot (RIGHT or LEFT)
 
@@ -135,6 +145,7 @@ class Command(NamedTuple):
   """What a controller asks of the plant for one step."""
   cop: jax.Array       # (2,) desired CoP, m
   cmp: jax.Array       # (2,) desired CMP, m
+  vrp_z: jax.Array     # () the VRP's height, m (the CoM height keeps z constant)
   contact: jax.Array   # (2,) bool, desired contact
   footstep: jax.Array  # (2,) where a foot coming down lands, m
 
@@ -151,7 +162,8 @@ def quiet_stance(push: push_lib.PushSchedule, stance_width=0.152, dtype=jnp.floa
   """Quiet double stance, feet side by side (paper: centres at y = ±0.076 m), CoM between."""
   half = 0.5 * stance_width
   return Scenario(push, jnp.array([[0.0, -half], [0.0, half]], dtype), jnp.array([True, True]),
-                  jnp.zeros(2, dtype), jnp.zeros(2, dtype), jnp.asarray(False), jnp.asarray(0))
+                  jnp.zeros(2, dtype), jnp.zeros(2, dtype), jnp.zeros((), dtype),
+                  jnp.asarray(False), jnp.asarray(0))
 
 
 def support_polygon(foot, feet, contact):
@@ -176,7 +188,7 @@ class LipEnv(NamedTuple):
   def reset(self, key, scenario: Scenario) -> State:
     p = self.params
     dtype = p.mass.dtype
-    com = jnp.concatenate([scenario.com.astype(dtype), p.height[None]])
+    com = jnp.concatenate([scenario.com.astype(dtype), (p.height + scenario.dz)[None]])
     vel = jnp.concatenate([scenario.com_vel.astype(dtype), jnp.zeros(1, dtype)])
     obs = Observation(jnp.zeros((), dtype), com, vel, scenario.feet.astype(dtype),
                       scenario.contact, jnp.zeros(3, dtype))
@@ -193,13 +205,14 @@ class LipEnv(NamedTuple):
     support = support_polygon(p.foot, feet, command.contact)
     cop, cmp = apply_limits(command.cop, command.cmp, support, p.cmp_offset_max)
     force = push_lib.force(state.push, obs.t)
-    com, vel, ldot = lip_step(obs.com[:2], obs.com_vel[:2], cmp, force[:2], p.omega, p.mass, p.dt)
-    zero = jnp.zeros(1, com.dtype)
-    ldot, key = jnp.concatenate([ldot, zero]), state.key
+    omega, omega_dot = dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+    kappa = jnp.sqrt(jnp.maximum(omega**2 - omega_dot, 1e-6))
+    vrp = jnp.concatenate([cmp, command.vrp_z[None]])
+    com, vel, ldot = lip_step(obs.com, obs.com_vel, vrp, force, kappa, p.mass, p.dt)
+    key = state.key
     if p.ldot_noise is not None:
       key, noise_key = jax.random.split(key)
       ldot = ldot + p.ldot_noise * jax.random.normal(noise_key, (3,), ldot.dtype)
-    obs = Observation(obs.t + p.dt, jnp.concatenate([com, obs.com[2:]]),
-                      jnp.concatenate([vel, zero]), feet, command.contact, ldot)
+    obs = Observation(obs.t + p.dt, com, vel, feet, command.contact, ldot)
     return State(obs, state.push, key, {"cop": cop, "cmp": cmp, "push": force},
                  {"support": support})

@@ -51,7 +51,8 @@ def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
   scenario = lip.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
   state = env.reset(jax.random.key(0), scenario._replace(com_vel=jnp.array([0.1, 0.0])))
   command = lip.Command(cop=jnp.array([0.02, -0.05]), cmp=jnp.array([0.05, -0.05]),
-                        contact=jnp.array([True, False]), footstep=jnp.zeros(2))
+                        vrp_z=env.params.height, contact=jnp.array([True, False]),
+                        footstep=jnp.zeros(2))
   new = env.step(state, command)
   p = env.params
   force = push.force(scenario.push, 0.0)[:2]
@@ -61,6 +62,7 @@ def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
   np.testing.assert_allclose(new.obs.com[:2], com, atol=1e-12)
   np.testing.assert_allclose(new.obs.com_vel[:2], vel, atol=1e-12)
   np.testing.assert_allclose(new.obs.ldot[:2], ldot, atol=1e-9)
+  np.testing.assert_allclose(new.obs.com[2], p.height, atol=1e-15)  # VRP at the CoM height
   # The right foot alone holds the CoP; a foot coming down lands at the footstep.
   far = env.step(state, command._replace(cop=jnp.array([0.0, 0.3]), cmp=jnp.array([0.0, 0.3])))
   np.testing.assert_allclose(far.metrics["cop"], [0.0, -0.026], atol=1e-12)
@@ -71,11 +73,45 @@ def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
   np.testing.assert_allclose(landed.obs.feet[0], state.obs.feet[0])
 
 
+def test_time_varying_omega_step_against_rk4():
+  """Height moving: the plant's step (κ held per step) against RK4 of Eq. 1, 2 and 6."""
+  env = lip.LipEnv(lip.default_params(dtype=jnp.float64))
+  scenario = lip.quiet_stance(push.push(60.0, 0.5, 0.0, 1.0), dtype=jnp.float64)
+  state = env.reset(jax.random.key(0), scenario._replace(dz=jnp.asarray(-0.04)))
+  command = lip.Command(jnp.array([0.02, 0.0]), jnp.array([0.03, 0.01]), jnp.asarray(0.86),
+                        jnp.array([True, True]), jnp.zeros(2))
+  vrp = np.array([0.03, 0.01, 0.86])
+  force = np.asarray(push.force(scenario.push, 0.0))
+  mass = float(env.params.mass)
+
+  def rhs(y):
+    x, v = y[:3], y[3:]
+    omega = np.sqrt(9.81 / x[2])
+    omega_dot = -0.5 * omega * v[2] / x[2]
+    return np.concatenate([v, (omega**2 - omega_dot) * (x - vrp) + force / mass])
+
+  y = np.concatenate([np.asarray(state.obs.com), np.asarray(state.obs.com_vel)])
+  h = 1e-4
+  steps = 40
+  for _ in range(steps):
+    state = env.step(state, command)
+  for _ in range(int(round(steps * float(env.params.dt) / h))):
+    k1 = rhs(y)
+    k2 = rhs(y + h / 2 * k1)
+    k3 = rhs(y + h / 2 * k2)
+    k4 = rhs(y + h * k3)
+    y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+  assert y[2] - 0.90 > 0.005  # the height moved, so ω did
+  np.testing.assert_allclose(state.obs.com, y[:3], atol=2e-5)
+  np.testing.assert_allclose(state.obs.com_vel, y[3:], atol=2e-4)
+
+
 def test_ldot_noise_has_the_configured_std():
   env = lip.LipEnv(lip.default_params(ldot_noise=(4.0, 2.0, 0.0)))
   scenario = lip.quiet_stance(push.push(0.0, 0.0))
   states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 4000), scenario)
-  command = lip.Command(jnp.zeros(2), jnp.zeros(2), jnp.array([True, True]), jnp.zeros(2))
+  command = lip.Command(jnp.zeros(2), jnp.zeros(2), env.params.height, jnp.array([True, True]),
+                        jnp.zeros(2))
   new = jax.vmap(env.step, (0, None))(states, command)
   std = np.std(np.asarray(new.obs.ldot), axis=0)
   np.testing.assert_allclose(std, [4.0, 2.0, 0.0], rtol=0.06, atol=1e-6)
@@ -119,6 +155,19 @@ def test_quiet_standing_stays_put_and_the_dob_sees_the_push(push_sweep):
   during = (t > 0.25) & (t < 0.35)
   np.testing.assert_allclose(np.asarray(rec.disturbance[6, during, 0]), 30.0, rtol=0.03)
   np.testing.assert_allclose(np.asarray(rec.push[6, during, 0]), 30.0)
+
+
+def test_height_offset_recovers_with_time_varying_omega():
+  """4 cm low at t = 0: the z law (k_ξ,z = 7.5) lifts the CoM back while x-y stay balanced."""
+  scen = pushes([0.0, 120.0], [0.0, 0.0])
+  scen = scen._replace(dz=jnp.full(2, -0.04, jnp.float32))
+  out, rec = rollout.rollout(PLANT, PARAMS, scen, 3.0, record=True)
+  z = np.asarray(rec.com[:, :, 2])
+  assert np.all(np.asarray(out.recovered))
+  assert np.all(np.asarray(out.steps) == 0)
+  np.testing.assert_allclose(z[:, -1], float(PLANT.height), atol=2e-3)
+  omega = np.sqrt(9.81 / z)
+  assert omega.max() - omega.min() > 0.05  # ω did vary
 
 
 def test_rollout_matches_the_per_scenario_closed_loop():

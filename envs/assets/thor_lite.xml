@@ -37,13 +37,13 @@
     <site size="0.006" rgba="0.2 0.8 0.2 1" group="3"/>
     <motor ctrllimited="true"/>
     <default class="hip">
-      <joint damping="1.0" armature="0.05"/>
+      <joint damping="1.0" armature="0.1"/>
     </default>
     <default class="knee">
-      <joint damping="1.0" armature="0.05" range="0 2.4"/>
+      <joint damping="1.0" armature="0.1" range="0 2.4"/>
     </default>
     <default class="ankle">
-      <joint damping="0.5" armature="0.02"/>
+      <joint damping="0.5" armature="0.05"/>
     </default>
     <default class="corner">
       <geom type="sphere" size="0.005" material="contact" group="3"/>
