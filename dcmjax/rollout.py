@@ -2,12 +2,13 @@
 
 Two ways to run the same controller functions (`dcmjax.controller`):
 
-- `rollout(env, params, scenarios, ...)`: a whole batch, jitted. Each control
-  step runs `prepare` for every scenario, solves the step QPs only for those
-  that asked (gathered `group` at a time: a step starts in a handful of the
-  thousands of control steps of a rollout), then `finish` and the plant step.
-  Every scenario's result is the same whatever else is in its batch.
-- `ClosedLoop(env, params)`: `reset(key, scenario) -> State` and
+- `rollout(plant, params, scenarios, horizon)`: a whole batch, jitted. Each
+  control step runs `controller.needs_step` for every scenario, then
+  `controller.begin_step` (the two QPs) only for those that asked, gathered
+  `group` at a time (a step starts in a handful of a rollout's thousand control
+  steps), then `controller.finish` and the plant step. Scenarios do not
+  interact: which others share the batch or the QP group changes nothing.
+- `ClosedLoop(plant, params)`: `reset(key, scenario) -> State` and
   `step(state) -> State` for one scenario, pure and vmappable, with the QPs
   under `lax.cond` (under `vmap` both branches run: use `rollout` for batches).
 
