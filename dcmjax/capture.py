@@ -288,6 +288,11 @@ def analytic(config: CaptureConfig, directions):
 def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   """Runs (or resumes) a sweep and writes `out` (.npz) and its PNG; returns the arrays."""
   check(config)
+  phases = config.swing_time + config.double_support + config.final_double_support
+  if config.horizon < phases + 0.5:
+    print(f"dcmjax capture: warning: horizon {config.horizon} s is shorter than a step's phases "
+          f"({phases} s) plus 0.5 s to settle; rollouts that step cannot come to rest in it",
+          file=sys.stderr)
   if not out.endswith(".npz"):
     out += ".npz"
   axes = grid(config)
