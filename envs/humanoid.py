@@ -1,0 +1,132 @@
+"""The MJX humanoid plant (issue 4, first part): the LIP's interface on full-body physics.
+
+`HumanoidEnv(model)`: `reset(key, scenario) -> State` and `step(state,
+torques) -> State`, pure and vmappable, with `State.data` the `mjx.Data`. The
+observation is the reduced-order model's (`envs.lip.Observation`): the
+whole-body CoM and its velocity, the two foot reference points (sole centres,
+x-y; right then left, as in `envs.lip`), contact flags and the measured
+momentum rate, so the same controller reads both plants.
+
+Pushes from the same `envs.push` schedule act on the pelvis through
+`xfrc_applied`. The measured momentum rate is m (v_com(t) − v_com(t − h))/h
+over the last control step h: what the paper gets by fusing foot force
+sensing with rigid-body dynamics, push included, here exact. The robot
+balances only through its joint torques: nothing writes qpos or qvel after
+`reset`.
+
+Units: m, s, kg, N, N·m. One control step is `substeps` physics steps of the
+model's timestep with the torques held.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs import humanoid_model, lip, push as push_lib
+
+
+class State(NamedTuple):
+  data: mjx.Data
+  obs: lip.Observation
+  push: push_lib.PushSchedule
+  key: jax.Array
+  metrics: dict       # "push" (3,) N applied over the last step
+  info: dict          # "momentum" (3,) kg·m/s, m v_com at the end of the last step
+
+
+class Indices(NamedTuple):
+  """Static indices of the spec's parts in the model (numpy, not traced)."""
+  pelvis: int
+  foot_sites: np.ndarray    # (2,) right, left
+  corner_sites: np.ndarray  # (2, 4) right, left
+  qadr: np.ndarray          # (12,) leg joints' qpos addresses, spec order
+  dadr: np.ndarray          # (12,) their dof addresses
+  actuators: np.ndarray     # (12,)
+  key: int                  # the stand keyframe
+
+
+def indices(model: mujoco.MjModel, spec=humanoid_model.THOR_LITE_SPEC) -> Indices:
+  humanoid_model.check_spec(model, spec)
+  site = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, n)
+  left, right = 0, 1  # the spec's order
+  qadr, dadr, act = humanoid_model.leg_indices(model, spec)
+  return Indices(
+      pelvis=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, spec.pelvis_body),
+      foot_sites=np.array([site(spec.foot_sites[right]), site(spec.foot_sites[left])]),
+      corner_sites=np.array([[site(n) for n in spec.corner_sites[right]],
+                             [site(n) for n in spec.corner_sites[left]]]),
+      qadr=qadr, dadr=dadr, actuators=act,
+      key=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, spec.stand_key))
+
+
+def com_state(m: mjx.Model, d: mjx.Data):
+  """Whole-body CoM (3,) m and its velocity (3,) m/s from positions and cvel."""
+  com = d.subtree_com[0]
+  root = jnp.asarray(m.body_rootid)
+  offset = d.xipos - d.subtree_com[root]
+  vel = d.cvel[:, 3:] + jnp.cross(d.cvel[:, :3], offset)  # each body's CoM velocity
+  mass = jnp.asarray(m.body_mass)
+  return com, jnp.sum(mass[:, None] * vel, axis=0) / jnp.sum(mass)
+
+
+def _contact(m: mjx.Model, d: mjx.Data, corner_sites):
+  """(2,) bool: a foot is in contact when one of its corners is within 2 mm of the floor."""
+  z = d.site_xpos[corner_sites.reshape(-1), 2].reshape(2, -1)
+  return jnp.any(z < 2e-3, axis=-1)
+
+
+class HumanoidEnv:
+  """See the module docstring. `substeps` physics steps per control step."""
+
+  def __init__(self, model: mujoco.MjModel | None = None, spec=humanoid_model.THOR_LITE_SPEC,
+               substeps: int = 2):
+    self.model = humanoid_model.load_model() if model is None else model
+    self.idx = indices(self.model, spec)
+    if substeps < 1:
+      raise ValueError(f"substeps: must be ≥ 1, got {substeps}")
+    self.substeps = substeps
+    self.mjx_model = mjx.put_model(self.model)
+    self.mass = float(self.model.body_subtreemass[0])
+    self.dt = float(self.model.opt.timestep) * substeps
+    stand = mujoco.MjData(self.model)
+    mujoco.mj_resetDataKeyframe(self.model, stand, self.idx.key)
+    mujoco.mj_forward(self.model, stand)
+    self.stand_qpos = np.array(stand.qpos)
+
+  def _observe(self, d: mjx.Data, t, ldot):
+    m, idx = self.mjx_model, self.idx
+    com, vel = com_state(m, d)
+    feet = d.site_xpos[idx.foot_sites, :2]
+    return lip.Observation(t, com, vel, feet, _contact(m, d, idx.corner_sites), ldot)
+
+  def reset(self, key, scenario: lip.Scenario) -> State:
+    """The stand keyframe; the scenario gives the pushes (feet and CoM come from the model)."""
+    m = self.mjx_model
+    d = mjx.make_data(m)
+    d = d.replace(qpos=jnp.asarray(self.stand_qpos, d.qpos.dtype))
+    d = mjx.forward(m, d)
+    dtype = d.qpos.dtype
+    obs = self._observe(d, jnp.zeros((), dtype), jnp.zeros(3, dtype))
+    return State(d, obs, jax.tree.map(lambda x: jnp.asarray(x, dtype), scenario.push), key,
+                 {"push": jnp.zeros(3, dtype)}, {"momentum": self.mass * obs.com_vel})
+
+  def step(self, state: State, torques) -> State:
+    """Holds the (12,) leg torques (N·m, spec order, clipped to the actuator limits)."""
+    m, idx = self.mjx_model, self.idx
+    force = push_lib.force(state.push, state.obs.t)
+    xfrc = jnp.zeros_like(state.data.xfrc_applied).at[idx.pelvis, :3].set(force)
+    ctrl = jnp.zeros_like(state.data.ctrl).at[idx.actuators].set(torques)
+    d = state.data.replace(ctrl=ctrl, xfrc_applied=xfrc)
+    d = jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(m, d), d)
+    # mjx.step leaves the kinematics of the state it started from: bring the
+    # positions, CoM and cvel up to the new state (no collision or solve).
+    d = mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+    _, vel = com_state(m, d)
+    momentum = self.mass * vel
+    ldot = (momentum - state.info["momentum"]) / self.dt
+    obs = self._observe(d, state.obs.t + self.dt, ldot)
+    return State(d, obs, state.push, state.key, {"push": force}, {"momentum": momentum})

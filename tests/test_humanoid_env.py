@@ -1,0 +1,101 @@
+"""The MJX humanoid plant against MuJoCo C and Newton's second law."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from envs import humanoid, lip, push
+
+KP, KD = 2000.0, 40.0  # a stiff joint PD about the stand pose: a plant check, not the controller
+
+
+@pytest.fixture(scope="module")
+def env():
+  return humanoid.HumanoidEnv()
+
+
+def pd_torques(qpos_leg, qvel_leg, bias_leg, q_star):
+  """The same hold law for both simulators: gravity/bias compensation plus joint PD."""
+  return bias_leg + KP * (q_star - qpos_leg) - KD * qvel_leg
+
+
+def test_mjx_rollout_agrees_with_mujoco_c(env):
+  """1 s under the same controller and a 60 N pelvis push: float32 MJX beside float64 C."""
+  idx = env.idx
+  schedule = push.push(60.0, 0.4, onset=0.2, duration=0.25)
+  steps = int(round(1.0 / env.dt))
+  q_star = env.stand_qpos[idx.qadr]
+
+  @jax.jit
+  def run(key):
+    state = env.reset(key, lip.quiet_stance(schedule))
+
+    def body(state, _):
+      d = state.data
+      tau = pd_torques(d.qpos[idx.qadr], d.qvel[idx.dadr], d.qfrc_bias[idx.dadr],
+                       jnp.asarray(q_star, d.qpos.dtype))
+      state = env.step(state, tau)
+      return state, state.data.qpos
+    return jax.lax.scan(body, state, None, length=steps)[1]
+
+  with jax.enable_x64(False):
+    mjx_qpos = np.asarray(run(jax.random.key(0)))
+
+  model = env.model
+  data = mujoco.MjData(model)
+  mujoco.mj_resetDataKeyframe(model, data, idx.key)
+  mujoco.mj_forward(model, data)
+  c_qpos = []
+  for k in range(steps):
+    t = k * env.dt
+    data.ctrl[idx.actuators] = pd_torques(data.qpos[idx.qadr], data.qvel[idx.dadr],
+                                          data.qfrc_bias[idx.dadr], q_star)
+    data.xfrc_applied[:] = 0.0
+    data.xfrc_applied[idx.pelvis, :3] = np.asarray(push.force(schedule, t))
+    for _ in range(env.substeps):
+      mujoco.mj_step(model, data)
+    c_qpos.append(data.qpos.copy())
+  c_qpos = np.array(c_qpos)
+  moved = np.max(np.abs(c_qpos[:, 0] - c_qpos[0, 0]))
+  assert moved > 0.005  # the push moved the pelvis, so the comparison means something
+  error = np.max(np.abs(mjx_qpos - c_qpos), axis=0)
+  print(f"\nMJX vs MuJoCo C over 1 s: pelvis max |Δx| {error[:3].max():.2e} m (moved {moved:.3f} m),"
+        f" joints max {error[7:].max():.2e} rad")
+  assert error[:3].max() < 1e-3
+  assert error[7:].max() < 1e-2
+
+
+def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
+  """Off the ground, m·Δv_com/Δt must equal m g + F.
+
+  To first order in the step: v_com = J_com(q) q̇ is evaluated at two
+  configurations, and the push on the pelvis (not at the CoM) turns the body.
+  """
+  schedule = push.push(50.0, 1.0, onset=0.0, duration=1.0)
+  with jax.enable_x64(False):
+    state = env.reset(jax.random.key(0), lip.quiet_stance(schedule))
+    lifted = state.data.replace(qpos=state.data.qpos.at[2].add(1.0))
+    from mujoco import mjx
+    state = state._replace(data=mjx.forward(env.mjx_model, lifted))
+    state = state._replace(info={"momentum": env.mass * humanoid.com_state(
+        env.mjx_model, state.data)[1]})
+    step = jax.jit(env.step)
+    for _ in range(3):
+      state = step(state, jnp.zeros(12))
+  expected = np.array([50 * np.cos(1.0), 50 * np.sin(1.0), -env.mass * 9.81])
+  np.testing.assert_allclose(np.asarray(state.obs.ldot), expected, rtol=0.02, atol=0.05)
+  assert not np.any(np.asarray(state.obs.contact))
+
+
+def test_reset_observation_matches_the_model(env):
+  with jax.enable_x64(False):
+    state = env.reset(jax.random.key(0), lip.quiet_stance(push.push(0.0, 0.0)))
+  obs = state.obs
+  np.testing.assert_allclose(np.asarray(obs.feet), [[0.0, -0.076], [0.0, 0.076]], atol=2e-3)
+  np.testing.assert_allclose(float(obs.com[2]), 0.94, atol=0.02)
+  assert np.all(np.asarray(obs.contact))
+  assert abs(env.mass - 59.0) < 0.5
+  with pytest.raises(ValueError, match="substeps"):
+    humanoid.HumanoidEnv(env.model, substeps=0)
