@@ -28,7 +28,6 @@ import argparse
 import datetime
 import hashlib
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -42,6 +41,7 @@ import numpy as np
 sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import dcmjax  # noqa: E402
+from common import machine  # noqa: E402
 from dcmjax import controller, rollout, tracking  # noqa: E402
 from envs import lip  # noqa: E402
 from envs import push as push_lib  # noqa: E402
@@ -58,22 +58,6 @@ def log(*args):
 
 
 # --- machine and sources -------------------------------------------------------
-
-def machine():
-  model = "unknown"
-  try:
-    with open("/proc/cpuinfo") as f:
-      for line in f:
-        if line.startswith("model name"):
-          model = line.split(":", 1)[1].strip()
-          break
-  except OSError:
-    pass
-  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-  device = jax.devices()[0]
-  return (f"{model}, {cores} cores ({platform.machine()}), {device.platform} device "
-          f"{device.device_kind}, jax {jax.__version__}")
-
 
 def source_digest():
   """sha256 (12 hex digits) over the sources the rollout runs, as imported."""

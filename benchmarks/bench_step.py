@@ -15,7 +15,6 @@ import datetime
 import functools
 import hashlib
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -34,6 +33,7 @@ sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from reference import quadprog_matrices, random_problem, solve_quadprog  # noqa: E402
 
+from common import machine  # noqa: E402
 from dcmjax import step  # noqa: E402
 
 COST_FLOOR = 1e-9   # relative cost errors divide by max(J*, COST_FLOOR)
@@ -149,21 +149,6 @@ def source_version():
   except (OSError, subprocess.CalledProcessError):
     commit, dirty = "unknown", False
   return digest, f"{commit}{' + uncommitted changes' if dirty else ''}"
-
-
-def machine():
-  model = "unknown"
-  try:
-    with open("/proc/cpuinfo") as f:
-      for line in f:
-        if line.startswith("model name"):
-          model = line.split(":", 1)[1].strip()
-          break
-  except OSError:
-    pass
-  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-  return f"{model}, {cores} cores ({platform.machine()}, jax {jax.__version__}, " \
-         f"{jax.devices()[0].platform})"
 
 
 def main():

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcmjax import dcm, polygon, step, tracking, trajectory
-from envs.lip import LEFT, RIGHT, Command, LipParams, Observation, apply_limits, support_polygon
+from envs.lip import Command, LipParams, Observation, apply_limits, support_polygon
 
 
 class ControllerParams(NamedTuple):
