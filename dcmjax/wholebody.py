@@ -25,8 +25,14 @@ the PI law and the DOB on top, measured on thor_lite:
   accelerations.
 
 The DOB then reads the tracking error as a disturbance (it estimates 260–290 N
-for the 60 N push). The next step is an acceleration-level (inverse-dynamics)
-controller: a small QP on q̈, contact forces and torques.
+for the 60 N push), and that wound-up estimate is what holds the robot: with
+k_d = 0 the CoM drifts 6 cm in 3 s standing, and the 60 N push diverges.
+
+A first try at accelerations tracked worse (rms 523 N under the push) and was
+dropped: q̈ by least squares on the base's rows of the dynamics, the contact
+constraints and the posture, then τ = M q̈ + h − J_cᵀ f. The next step is a
+proper acceleration-level controller: one QP on q̈, the contact forces and the
+torques together.
 """
 
 from typing import NamedTuple
@@ -122,3 +128,4 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   q, qd = d.qpos[idx.qadr], d.qvel[idx.dadr]
   posture = gains.posture_kp * (stand_qpos[idx.qadr] - q) - gains.posture_kd * qd
   return (d.qfrc_bias - generalised)[idx.dadr] + posture
+
