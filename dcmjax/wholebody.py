@@ -8,31 +8,17 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
    angular velocity).
 2. Contact forces at the foot corners in contact, each a non-negative mix of
    the four edges of its friction pyramid: min ‖A λ − w‖² + ε‖λ‖², λ ≥ 0, by
-   projected gradient with a static iteration count (so it jits, vmaps and
-   differentiates).
-3. Torques τ = (h − Σ J_iᵀ f_i) on the leg joints (h the bias forces: the
-   quasi-static balance of the legs), plus a weak joint PD towards the stand
-   pose that holds what the contact forces leave free (hip yaw, knee bend).
+   FISTA with a static iteration count (so it jits, vmaps and differentiates).
+3. Inverse dynamics (`torques`): accelerations consistent with the floating
+   base's dynamics under those forces and with the feet held, then τ.
 
-Pure JAX on `mjx.Data`; units N, N·m, m, rad.
-
-Status (work in progress, not wired into a command or the tests yet). With
-the PI law and the DOB on top, measured on thor_lite:
-- it stands for 10 s; the CoM deviates by at most 1.3 cm and ends within 4 mm;
-- it holds a 60 N, 0.25 s pelvis push without a step;
-- it tracks the commanded momentum rate poorly: rms error 13–18 N standing and
-  141–219 N under that push. The quasi-static torques ignore the body's
-  accelerations.
-
-The DOB then reads the tracking error as a disturbance (it estimates 260–290 N
-for the 60 N push), and that wound-up estimate is what holds the robot: with
-k_d = 0 the CoM drifts 6 cm in 3 s standing, and the 60 N push diverges.
-
-A first try at accelerations tracked worse (rms 523 N under the push) and was
-dropped: q̈ by least squares on the base's rows of the dynamics, the contact
-constraints and the posture, then τ = M q̈ + h − J_cᵀ f. The next step is a
-proper acceleration-level controller: one QP on q̈, the contact forces and the
-torques together.
+Pure JAX on `mjx.Data`; units N, N·m, m, rad. Work in progress: double
+support only (no swing yet), not wired into a command. Measured on thor_lite
+(tests/test_humanoid_control.py):
+- 10 s of quiet standing: no measurable CoM drift;
+- a 60 N, 0.25 s forward push on the pelvis: the peak CoM excursion is 0.59 cm
+  with the DOB and 3.27 cm without it (k_d = 0);
+- the DOB's estimate late in the push is 61.3 N.
 """
 
 from typing import NamedTuple
@@ -42,15 +28,16 @@ import jax.numpy as jnp
 from mujoco import mjx
 from mujoco.mjx._src import support
 
-from dcmjax import dcm
+from dcmjax import dcm, tracking
 
 
 class WholeBodyGains(NamedTuple):
   """Pytree of gains; defaults from `default_gains`."""
   orientation_kp: jax.Array  # (3,) N·m/rad on the pelvis's roll, pitch, yaw
   orientation_kd: jax.Array  # (3,) N·m·s/rad
-  posture_kp: jax.Array      # () N·m/rad, joint PD towards the stand pose
-  posture_kd: jax.Array      # () N·m·s/rad
+  posture_kp: jax.Array      # () 1/s², joint PD towards the stand pose (an acceleration)
+  posture_kd: jax.Array      # () 1/s
+  posture_weight: jax.Array  # () weight of that task beside the dynamics and contacts
   friction: jax.Array        # () μ used for the pyramid (below the model's 1.0)
   regularisation: jax.Array  # () ε on the pyramid weights
 
@@ -58,7 +45,7 @@ class WholeBodyGains(NamedTuple):
 def default_gains(dtype=jnp.float32) -> WholeBodyGains:
   f = lambda x: jnp.asarray(x, dtype)
   return WholeBodyGains(f([400.0, 400.0, 100.0]), f([40.0, 40.0, 10.0]), f(60.0), f(4.0),
-                        f(0.7), f(1e-6))
+                        f(1e-4), f(0.7), f(1e-4))
 
 
 def _pyramid(mu):
@@ -68,7 +55,7 @@ def _pyramid(mu):
   return d / jnp.linalg.norm(d, axis=1, keepdims=True)
 
 
-def distribute(force, moment, corners, com, active, gains: WholeBodyGains, iterations=60):
+def distribute(force, moment, corners, com, active, gains: WholeBodyGains, iterations=100):
   """Contact forces (C, 3) at `corners` (C, 3) whose wrench about `com` best matches.
 
   Args:
@@ -80,13 +67,14 @@ def distribute(force, moment, corners, com, active, gains: WholeBodyGains, itera
   columns_f = jnp.broadcast_to(d, arm.shape[:1] + d.shape)       # (C, 4, 3)
   columns_m = jnp.cross(arm[:, None, :], columns_f)              # (C, 4, 3)
   # Scale the moment rows by a typical lever arm so both rows weigh alike.
-  lever = 0.1
+  lever = 0.3
   A = jnp.concatenate([columns_f, columns_m / lever], axis=-1)   # (C, 4, 6)
   A = jnp.where(active[:, None, None], A, 0.0).reshape(-1, 6).T  # (6, 4C)
   w = jnp.concatenate([force, moment / lever])
-  H = A.T @ A + gains.regularisation * jnp.sum(force**2) * jnp.eye(A.shape[1])
+  H = A.T @ A
+  H = H + gains.regularisation * jnp.mean(jnp.diag(H)) * jnp.eye(A.shape[1])
   g = A.T @ w
-  step = 1.0 / (jnp.trace(H) + 1e-9)                             # ≤ 1 / λ_max
+  step = 1.0 / (jnp.max(jnp.sum(jnp.abs(H), axis=1)) + 1e-9)    # Gershgorin: ≤ 1 / λ_max
   lam = jnp.zeros(A.shape[1], force.dtype)
 
   def body(_, carry):  # FISTA on the non-negative weights
@@ -107,10 +95,19 @@ def _tilt_error(quat):
 
 def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, active,
             gains: WholeBodyGains):
-  """Leg torques (12,) that realise `momentum_rate` (3,) N with the corners in contact.
+  """Leg torques (12,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
+
+  Inverse dynamics with the distributed contact forces f: the accelerations q̈
+  are the least-squares solution of
+  - the floating base's rows of M q̈ + h = Sᵀτ + J_cᵀ f, which hold whatever τ
+    is, so that the contact forces are the ones the dynamics produce;
+  - the corners in contact stay put: J_c q̈ + J̇_c q̇ = 0;
+  - a joint PD towards the stand pose, weighted by `posture_weight`, for the
+    joints the first two leave free (a swing leg);
+  then τ = M q̈ + h − J_cᵀ f on the leg joints.
 
   Args:
-    idx: `envs.humanoid.Indices`; active: (2,) bool, right and left foot in contact.
+    idx: `envs.humanoid.Indices`; stand_qpos: (nq,) the posture's target.
   """
   com = d.subtree_com[0]
   corner_ids = idx.corner_sites.reshape(-1)
@@ -118,14 +115,59 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   in_contact = jnp.repeat(active, idx.corner_sites.shape[1])
   force = momentum_rate + jnp.array([0.0, 0.0, mass * dcm.GRAVITY], momentum_rate.dtype)
   pelvis = idx.pelvis
-  omega = d.cvel[pelvis, :3]
   moment = (gains.orientation_kp * _tilt_error(d.xquat[pelvis])
-            - gains.orientation_kd * omega)
+            - gains.orientation_kd * d.cvel[pelvis, :3])
   f = distribute(force, moment, corners, com, in_contact, gains)
   bodies = jnp.asarray(m.site_bodyid)[corner_ids]
-  jacs = jax.vmap(lambda p, b: support.jac(m, d, p, b)[0])(corners, bodies)  # (C, nv, 3)
-  generalised = jnp.einsum("cvk,ck->v", jacs, f)
-  q, qd = d.qpos[idx.qadr], d.qvel[idx.dadr]
-  posture = gains.posture_kp * (stand_qpos[idx.qadr] - q) - gains.posture_kd * qd
-  return (d.qfrc_bias - generalised)[idx.dadr] + posture
+  jac = jax.vmap(lambda p, b: support.jac(m, d, p, b)[0])(corners, bodies)       # (C, nv, 3)
+  jac_dot = jax.vmap(lambda p, b: support.jac_dot(m, d, p, b)[0])(corners, bodies)
+  Jc = jnp.swapaxes(jac, 1, 2).reshape(-1, m.nv)                                # (3C, nv)
+  drift = jnp.einsum("cvk,v->ck", jac_dot, d.qvel).reshape(-1)
+  M, h = support.full_m(m, d), d.qfrc_bias
+  contact = Jc.T @ f.reshape(-1)
+  held = jnp.repeat(in_contact, 3).astype(M.dtype)
+  dadr = jnp.asarray(idx.dadr)
+  joint = jnp.zeros((dadr.shape[0], m.nv), M.dtype).at[jnp.arange(dadr.shape[0]), dadr].set(1.0)
+  posture = (gains.posture_kp * (stand_qpos[idx.qadr] - d.qpos[idx.qadr])
+             - gains.posture_kd * d.qvel[idx.dadr])
+  tasks = [(M[:6] / mass, (contact[:6] - h[:6]) / mass, 1.0),
+           (Jc * held[:, None], -drift * held, 1.0),
+           (joint, posture, gains.posture_weight)]
+  normal = sum(w * A.T @ A for A, _, w in tasks) + 1e-8 * jnp.eye(m.nv, dtype=M.dtype)
+  qacc = jnp.linalg.solve(normal, sum(w * A.T @ b for A, b, w in tasks))
+  return (M @ qacc + h - contact)[dadr]
 
+
+def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None = None):
+  """Stands `env` (an `envs.humanoid.HumanoidEnv`) through `scenario` under the DCM law.
+
+  The PI law with the DOB (Fig. 2) tracks the DCM at rest over the feet's
+  centre and the CoM's initial height; `torques` realises its momentum rate.
+  Pure and vmappable over scenarios and DOB parameters.
+
+  Returns per control step (leading axis steps): CoM (3,), measured l̇ (3,),
+  commanded l̇ (3,), DOB estimate (3,), pelvis height ().
+  """
+  gains = default_gains() if gains is None else gains
+  idx = env.idx
+  stand = jnp.asarray(env.stand_qpos, jnp.float32)
+  state = env.reset(jax.random.key(0), scenario)
+  height = state.obs.com[2:]
+  steps = int(round(horizon / env.dt))
+  both = jnp.array([True, True])
+
+  def body(carry, _):
+    state, tracker = carry
+    obs = state.obs
+    omega, omega_dot = dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+    ref = tracking.DCMRef(jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), height]),
+                          jnp.zeros(3, obs.com.dtype), omega, omega_dot)
+    out, tracker = tracking.track(pi_gains, dob, tracker, obs.com, obs.com_vel, ref, env.mass,
+                                  obs.ldot, env.dt)
+    tau = torques(env.mjx_model, state.data, idx, out.momentum_rate, env.mass, stand, both,
+                  gains)
+    state = env.step(state, tau)
+    return (state, tracker), (state.obs.com, state.obs.ldot, out.momentum_rate,
+                              out.disturbance, state.data.qpos[2])
+
+  return jax.lax.scan(body, (state, tracking.init_tracker()), None, length=steps)[1]
