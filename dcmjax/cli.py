@@ -116,6 +116,15 @@ def build_parser():
 
   from dcmjax import simulate
   simulate.add_parser(sub)
+
+  p = sub.add_parser("experiment", help="the paper's experiments on the MJX humanoid",
+                     description="Runs one of the paper's experiments on the MJX humanoid and "
+                     "writes DIR/summary.json and figures. dob: standing under pelvis pushes "
+                     "up to 75 N, with and without the DOB (Fig. 6, 7).")
+  p.add_argument("name", help="dob (step-forward and step-diagonal: not built yet)")
+  p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
+  p.set_defaults(func=lambda args: __import__("dcmjax.experiment").experiment.run(
+      args.name, args.out))
   return parser
 
 

@@ -97,6 +97,11 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
             gains: WholeBodyGains):
   """Leg torques (12,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
 
+  Returns (τ, the momentum rate the distributed contact forces give, Σf + m g):
+  the two differ when the request is outside the friction pyramids or moves
+  the CoP off the feet. That realisable rate is the DOB's l̇_a (Eq. 7);
+  compared with the raw request, saturation would read as a disturbance.
+
   Inverse dynamics with the distributed contact forces f: the accelerations q̈
   are the least-squares solution of
   - the floating base's rows of M q̈ + h = Sᵀτ + J_cᵀ f, which hold whatever τ
@@ -135,7 +140,8 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
            (joint, posture, gains.posture_weight)]
   normal = sum(w * A.T @ A for A, _, w in tasks) + 1e-8 * jnp.eye(m.nv, dtype=M.dtype)
   qacc = jnp.linalg.solve(normal, sum(w * A.T @ b for A, b, w in tasks))
-  return (M @ qacc + h - contact)[dadr]
+  gravity = jnp.array([0.0, 0.0, mass * dcm.GRAVITY], f.dtype)
+  return (M @ qacc + h - contact)[dadr], jnp.sum(f, axis=0) - gravity
 
 
 def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None = None):
@@ -145,8 +151,12 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
   centre and the CoM's initial height; `torques` realises its momentum rate.
   Pure and vmappable over scenarios and DOB parameters.
 
-  Returns per control step (leading axis steps): CoM (3,), measured l̇ (3,),
-  commanded l̇ (3,), DOB estimate (3,), pelvis height ().
+  Returns a dict of per-control-step series (leading axis: steps), each at the
+  step's end unless noted: "t" (s), "com", "com_vel", "xi" (DCM estimate),
+  "xi_ref", "vrp" (commanded over the step), "ldot" (measured),
+  "ldot_commanded", "disturbance" (the DOB's l̇_d), "push" (applied over the
+  step), all (3,); "pelvis_z" () m. "ldot_commanded" is the realisable rate
+  of the distributed contact forces, the DOB's l̇_a.
   """
   gains = default_gains() if gains is None else gains
   idx = env.idx
@@ -164,10 +174,16 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
                           jnp.zeros(3, obs.com.dtype), omega, omega_dot)
     out, tracker = tracking.track(pi_gains, dob, tracker, obs.com, obs.com_vel, ref, env.mass,
                                   obs.ldot, env.dt)
-    tau = torques(env.mjx_model, state.data, idx, out.momentum_rate, env.mass, stand, both,
-                  gains)
+    tau, realised = torques(env.mjx_model, state.data, idx, out.momentum_rate, env.mass, stand,
+                            both, gains)
+    tracker = tracker._replace(commanded=realised)
     state = env.step(state, tau)
-    return (state, tracker), (state.obs.com, state.obs.ldot, out.momentum_rate,
-                              out.disturbance, state.data.qpos[2])
+    new = state.obs
+    omega_new, _ = dcm.omega_from_height(new.com[2], new.com_vel[2])
+    return (state, tracker), {
+        "t": new.t, "com": new.com, "com_vel": new.com_vel,
+        "xi": dcm.dcm(new.com, new.com_vel, omega_new), "xi_ref": ref.xi, "vrp": out.vrp,
+        "ldot": new.ldot, "ldot_commanded": realised, "disturbance": out.disturbance,
+        "push": state.metrics["push"], "pelvis_z": state.data.qpos[2]}
 
   return jax.lax.scan(body, (state, tracking.init_tracker()), None, length=steps)[1]

@@ -1,5 +1,7 @@
 """The DCM law on the MJX humanoid: standing, a pelvis push, the DOB's effect (issue 4 §4, §5)."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,7 +30,8 @@ def runs():
 
 
 def test_standing_ten_seconds_drifts_under_a_centimetre(runs):
-  env, (com, ldot, commanded, _, pelvis_z) = runs
+  env, out = runs
+  com, ldot, commanded, pelvis_z = out["com"], out["ldot"], out["ldot_commanded"], out["pelvis_z"]
   drift = np.max(np.linalg.norm(com[0, :, :2] - com[0, 0, :2], axis=-1))
   rms = np.sqrt(np.mean((ldot[0, 1:] - commanded[0, :-1]) ** 2, axis=0))
   print(f"\nstanding {HORIZON:.0f} s: CoM drift {100 * drift:.2f} cm; momentum-rate tracking rms "
@@ -38,7 +41,8 @@ def test_standing_ten_seconds_drifts_under_a_centimetre(runs):
 
 
 def test_the_dob_lowers_the_peak_com_excursion_of_a_push(runs):
-  env, (com, _, _, estimate, pelvis_z) = runs
+  env, out = runs
+  com, estimate, pelvis_z = out["com"], out["disturbance"], out["pelvis_z"]
   peak = [np.max(np.abs(com[k, :, 0] - com[k, 0, 0])) for k in (1, 2)]
   t = np.arange(1, com.shape[1] + 1) * env.dt
   late = (t > 0.65) & (t < 0.75)  # the last 0.1 s of the push
@@ -48,3 +52,30 @@ def test_the_dob_lowers_the_peak_com_excursion_of_a_push(runs):
   assert np.all(pelvis_z[1:] > 0.85)  # both stand through it
   assert peak[0] < 0.5 * peak[1]
   np.testing.assert_allclose(estimate[1, late, 0].mean(), PUSH, rtol=0.15)
+
+
+def test_dob_experiment_writes_the_summary_contract(tmp_path, capsys):
+  from dcmjax import cli
+  assert cli.main(["experiment", "dob", "--out", str(tmp_path)]) == 0
+  summary = json.loads((tmp_path / "summary.json").read_text())
+  # The applied impulse, summed independently over the control steps (force held over
+  # each, from the step's start time, which the float32 plant accumulates).
+  from dcmjax import experiment
+  dt = humanoid.HumanoidEnv().dt
+  schedule = push.make_schedule(*zip(*experiment.DOB_PUSHES))
+  times = np.concatenate([[0.0], np.cumsum(np.full(int(round(experiment.DOB_HORIZON / dt)) - 1,
+                                                   dt, np.float32), dtype=np.float32)])
+  impulse = sum(np.asarray(push.force(schedule, t)) for t in times.astype(np.float32)) * dt
+  for run in ("with_dob", "without_dob"):
+    s = summary[run]
+    assert set(s) >= {"recovered", "steps", "peak_dcm_error", "dob_peak_estimate",
+                      "applied_impulse"}
+    assert s["recovered"] and s["steps"] == []
+    np.testing.assert_allclose(s["applied_impulse"], impulse, atol=1e-3)
+  # The DOB lowers the peak DCM error, and its estimate reaches the largest push (75 N).
+  assert summary["with_dob"]["peak_dcm_error"] < 0.7 * summary["without_dob"]["peak_dcm_error"]
+  np.testing.assert_allclose(summary["with_dob"]["dob_peak_estimate"][0], 75.0, rtol=0.1)
+  assert (tmp_path / "dob.png").stat().st_size > 10_000
+  assert (tmp_path / "dcm.png").stat().st_size > 10_000
+  assert cli.main(["experiment", "step-forward", "--out", str(tmp_path)]) == 2
+  assert "reactive step" in capsys.readouterr().err

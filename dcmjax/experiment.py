@@ -1,0 +1,121 @@
+"""The paper's experiments on the MJX humanoid: `dcmjax experiment NAME --out DIR`.
+
+`dob` (Sec. V-A, Fig. 6 and 7): the humanoid stands while pushes of up to 75 N
+hit its pelvis, once with the DOB and once without (k_d = 0); writes
+`summary.json` (the contract below, nested under `with_dob` and `without_dob`),
+`dob.png` (the DOB estimate against the applied force) and `dcm.png` (DCM
+setpoint and estimate, and the VRP, in x and y).
+
+summary.json, per run:
+  recovered: bool, standing at the end (pelvis above 0.8 m all along, CoM
+    back within 2 cm of where it started);
+  steps: [] (standing: no steps);
+  peak_dcm_error: max |ξ_r − ξ| over x-y, m;
+  dob_peak_estimate: max |l̇_d| per axis, N;
+  applied_impulse: ∫F dt per axis, N·s.
+
+`step-forward` and `step-diagonal` need the humanoid's reactive step (the
+swing leg), which is not built yet; they are refused with a clear error.
+"""
+
+import json
+import os
+
+import numpy as np
+
+EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
+# (magnitude N, direction rad, onset s, duration s): four pelvis pushes, the largest 75 N.
+DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 2.0, 0.3), (50.0, np.pi, 3.5, 0.3),
+              (60.0, np.pi / 2, 5.0, 0.3))
+DOB_HORIZON = 7.0
+
+
+def _summary(series, dt):
+  xy = lambda k: series[k][:, :2]
+  error = np.linalg.norm(xy("xi_ref") - xy("xi"), axis=-1)
+  drift = np.linalg.norm(series["com"][-1, :2] - series["com"][0, :2])
+  return {
+      "recovered": bool(np.all(series["pelvis_z"] > 0.8) and drift < 0.02),
+      "steps": [],
+      "peak_dcm_error": float(error.max()),
+      "dob_peak_estimate": np.abs(series["disturbance"]).max(axis=0).tolist(),
+      "applied_impulse": (series["push"].sum(axis=0) * dt).tolist(),
+  }
+
+
+def run_dob(out_dir: str) -> dict:
+  import jax
+  import jax.numpy as jnp
+
+  from dcmjax import tracking, wholebody
+  from envs import humanoid, lip, push
+
+  env = humanoid.HumanoidEnv()
+  schedule = push.make_schedule(*zip(*DOB_PUSHES))
+  scenario = lip.quiet_stance(schedule)
+  dob = tracking.paper_dob_params()
+  k_d = jnp.stack([dob.k_d, jnp.zeros(3, jnp.float32)])
+  with jax.enable_x64(False):
+    run = jax.jit(jax.vmap(lambda k: wholebody.balance(
+        env, scenario, tracking.paper_pi_gains(), dob._replace(k_d=k), DOB_HORIZON)))
+    series = jax.tree.map(np.asarray, run(k_d))
+  runs = {name: {k: v[i] for k, v in series.items()}
+          for i, name in enumerate(("with_dob", "without_dob"))}
+  summary = {name: _summary(s, env.dt) for name, s in runs.items()}
+  better = 1.0 - summary["with_dob"]["peak_dcm_error"] / summary["without_dob"]["peak_dcm_error"]
+  summary["peak_dcm_error_reduction"] = float(better)
+  os.makedirs(out_dir, exist_ok=True)
+  with open(os.path.join(out_dir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=2)
+  _figures(runs, out_dir)
+  for name in ("with_dob", "without_dob"):
+    s = summary[name]
+    print(f"{name:12s} recovered {s['recovered']}  peak DCM error {100 * s['peak_dcm_error']:.2f} cm"
+          f"  DOB peak estimate {np.round(s['dob_peak_estimate'], 1).tolist()} N")
+  print(f"the DOB lowers the peak DCM error by {100 * better:.0f}%; wrote {out_dir}/summary.json, "
+        f"{out_dir}/dob.png and {out_dir}/dcm.png")
+  return summary
+
+
+def _figures(runs, out_dir):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  s = runs["with_dob"]
+  t = s["t"]
+  fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+  for k, (ax, name) in enumerate(zip(axes, "xyz")):
+    ax.plot(t, s["push"][:, k], "k-", lw=1, label="applied force")
+    ax.plot(t, s["disturbance"][:, k], "C3-", label="DOB estimate l̇_d")
+    ax.set_ylabel(f"{name} (N)")
+  axes[0].legend(fontsize=8)
+  axes[0].set_title("DOB estimate against the pelvis push (cf. paper Fig. 6)")
+  axes[-1].set_xlabel("time (s)")
+  fig.tight_layout()
+  fig.savefig(os.path.join(out_dir, "dob.png"), dpi=110)
+  plt.close(fig)
+
+  fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+  for k, (ax, name) in enumerate(zip(axes, "xy")):
+    for label, run, style in (("with DOB", runs["with_dob"], "-"),
+                              ("without DOB", runs["without_dob"], "--")):
+      ax.plot(t, run["xi"][:, k], "C1" + style, label=f"DCM estimate, {label}")
+      ax.plot(t, run["vrp"][:, k], "C0" + style, lw=0.8, label=f"VRP, {label}")
+    ax.plot(t, s["xi_ref"][:, k], "y-", lw=2, alpha=0.7, label="DCM setpoint")
+    ax.set_ylabel(f"{name} (m)")
+  axes[0].legend(fontsize=7, ncol=2)
+  axes[0].set_title("DCM setpoint and estimate, VRP (cf. paper Fig. 7)")
+  axes[-1].set_xlabel("time (s)")
+  fig.tight_layout()
+  fig.savefig(os.path.join(out_dir, "dcm.png"), dpi=110)
+  plt.close(fig)
+
+
+def run(name: str, out_dir: str) -> dict:
+  if name not in EXPERIMENTS:
+    raise ValueError(f"experiment: {name!r} is not one of {', '.join(EXPERIMENTS)}")
+  if name != "dob":
+    raise ValueError(f"experiment {name}: needs the humanoid's reactive step, not built yet "
+                     "(issue 4); `dcmjax simulate` runs it on the reduced-order model")
+  return run_dob(out_dir)
