@@ -361,8 +361,20 @@ def figure(result: dict, config: CaptureConfig, path: str):
   import matplotlib.pyplot as plt
 
   radial = "magnitude" if config.space == "push" else "offset"
-  theta, radius = result["direction"], result[radial]
+  directions = result["direction"]  # the analytic curves keep every direction
+  theta, radius = directions, result[radial]
   recovered = result["recovered"].reshape(theta.size, radius.size, -1).mean(-1)
+  # Plot at most 360 × 400 cells: block means of a finer map.
+  for axis, limit in ((0, 360), (1, 400)):
+    n = recovered.shape[axis]
+    if n > limit:
+      k = -(-n // limit)
+      keep = n // k * k
+      recovered = np.moveaxis(recovered, axis, 0)[:keep]
+      recovered = recovered.reshape(keep // k, k, -1).mean(1)
+      recovered = np.moveaxis(recovered, 0, axis)
+      coords = (theta if axis == 0 else radius)[:keep].reshape(-1, k).mean(1)
+      theta, radius = (coords, radius) if axis == 0 else (theta, coords)
   fig = plt.figure(figsize=(6.5, 6))
   ax = fig.add_subplot(projection="polar")
   dth = 2 * np.pi / theta.size
@@ -373,13 +385,13 @@ def figure(result: dict, config: CaptureConfig, path: str):
                        shading="flat")
   closed = lambda x: np.append(x, x[:1])
   if config.space == "dcm":
-    ax.plot(closed(theta), closed(result["analytic_offset"]), "k-", lw=1.5,
+    ax.plot(closed(directions), closed(result["analytic_offset"]), "k-", lw=1.5,
             label="analytic 1-step bound")
-    ax.plot(closed(theta), closed(result["analytic_zero_step"]), "k--", lw=1,
+    ax.plot(closed(directions), closed(result["analytic_zero_step"]), "k--", lw=1,
             label="analytic 0-step bound")
     unit = "initial DCM offset from the stance foot (m)"
   else:
-    ax.plot(closed(theta), closed(np.minimum(result["analytic_zero_step_magnitude"],
+    ax.plot(closed(directions), closed(np.minimum(result["analytic_zero_step_magnitude"],
                                              radius[-1] * 1.05)), "k--", lw=1,
             label="analytic bound without a step")
     unit = "push magnitude (N)"
