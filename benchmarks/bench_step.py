@@ -203,6 +203,7 @@ def main():
       step._solve, iterations=args.iterations)
   batched = jax.jit(jax.vmap(solve))
   single = jax.jit(solve)
+  single_all = jax.jit(functools.partial(solve, boundary="all"))
   compile_notes = []
 
   for dtype in (jnp.float32, jnp.float64):
@@ -210,14 +211,16 @@ def main():
     # One unvmapped jitted solve.
     one = stack_problem(problems[:1], dtype)
     one = jax.tree.map(lambda x: x[0], one)
-    log(f"timing dcmjax single {name}")
-    t0 = time.perf_counter()
-    plan = jax.block_until_ready(single(one))
-    compile_notes.append(f"dcmjax jit single {name}: first call {time.perf_counter() - t0:.2f} s")
-    assert plan.cop.dtype == dtype, plan.cop.dtype
-    lat = time_single(single, one)
-    err = errors(plan_x(plan)[None], problems[:1], ref_mats[:1], reference[:1])
-    rows.append(("dcmjax jit (single, unvmapped)", name, 1, lat, err))
+    for boundary, fn in (("walk", single), ("all", single_all)):
+      log(f"timing dcmjax single {name}, boundary={boundary}")
+      t0 = time.perf_counter()
+      plan = jax.block_until_ready(fn(one))
+      compile_notes.append(f"dcmjax jit single {name} boundary={boundary}: first call "
+                           f"{time.perf_counter() - t0:.2f} s")
+      assert plan.cop.dtype == dtype, plan.cop.dtype
+      lat = time_single(fn, one)
+      err = errors(plan_x(plan)[None], problems[:1], ref_mats[:1], reference[:1])
+      rows.append((f"dcmjax jit (single, unvmapped, boundary={boundary})", name, 1, lat, err))
 
     for batch in batches:
       pb = stack_problem(problems[:batch], dtype)

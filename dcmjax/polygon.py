@@ -121,18 +121,25 @@ def cop_weights(point, corners):
   triangle of the fan from corner 0 that holds the point.
   """
   n = corners.shape[-2]
-  q0, qi, qj = corners[0], corners[1:-1], corners[2:]
-  area = _cross(qi - q0, qj - q0)
-  safe = jnp.where(area > 0, area, 1.0)
-  l1 = _cross(point - q0, qj - q0) / safe
-  l2 = _cross(qi - q0, point - q0) / safe
-  l0 = 1.0 - l1 - l2
-  worst = jnp.where(area > 0, jnp.minimum(jnp.minimum(l0, l1), l2), -jnp.inf)
-  k = jnp.argmax(worst)
-  lam = jnp.clip(jnp.stack([l0[k], l1[k], l2[k]]), 0.0, None)
+  q0 = corners[0]
+  best, lam, k = -jnp.inf, jnp.zeros(3, corners.dtype), jnp.zeros((), jnp.int32)
+  for i in range(n - 2):  # the fan's triangles (0, i + 1, i + 2), kept elementwise
+    qi, qj = corners[i + 1], corners[i + 2]
+    area = _cross(qi - q0, qj - q0)
+    safe = jnp.where(area > 0, area, 1.0)
+    l1 = _cross(point - q0, qj - q0) / safe
+    l2 = _cross(qi - q0, point - q0) / safe
+    l0 = 1.0 - l1 - l2
+    worst = jnp.where(area > 0, jnp.minimum(jnp.minimum(l0, l1), l2), -jnp.inf)
+    better = worst > best
+    lam = jnp.where(better, jnp.stack([l0, l1, l2]), lam)
+    k = jnp.where(better, i, k)
+    best = jnp.maximum(worst, best)
+  lam = jnp.clip(lam, 0.0, None)
   lam = lam / jnp.sum(lam)
-  beta = jnp.zeros((n,), corners.dtype)
-  return beta.at[0].add(lam[0]).at[k + 1].add(lam[1]).at[k + 2].add(lam[2])
+  j = jnp.arange(n)
+  return (jnp.where(j == 0, lam[0], 0.0) + jnp.where(j == k + 1, lam[1], 0.0)
+          + jnp.where(j == k + 2, lam[2], 0.0)).astype(corners.dtype)
 
 
 def sweep(corners, shift):

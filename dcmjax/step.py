@@ -251,16 +251,19 @@ def _line_search(m: _Reduced, origin, direction, iterations, per_axis=False):
   Returns (t, the point, its `_Inner`).
   """
   dtype = origin.dtype
-  zero = jnp.zeros((2,) if per_axis else (), dtype)
+  zero = jnp.zeros(origin.shape if per_axis else origin.shape[:-1], dtype)
+
+  def point(t):  # lines along the last axis; per_axis: each axis its own line
+    return origin + (t if per_axis else t[..., None]) * direction
   last = iterations + 3
   tol = 64 * jnp.finfo(dtype).eps  # in t, which spans [0, 1]
 
   def body(k, state):
     t, lo, s_lo, c_lo, hi, s_hi, c_hi, width, width_before, s_0, s_1, _ = state
-    inner = _inner(m, origin + t * direction)
+    inner = _inner(m, point(t))
     s, c = inner.grad * direction, inner.curv * direction**2
     if not per_axis:
-      s, c = jnp.sum(s), jnp.sum(c)
+      s, c = jnp.sum(s, axis=-1), jnp.sum(c, axis=-1)
     # k = 0 evaluates t = 0 and k = 1 t = 1; they start the bracket.
     s_0, s_1 = jnp.where(k == 0, s, s_0), jnp.where(k == 1, s, s_1)
     left = jnp.where(k == 0, True, jnp.where(k == 1, False, s < 0))
@@ -295,15 +298,15 @@ def _line_search(m: _Reduced, origin, direction, iterations, per_axis=False):
   state = (zero, zero, zero, zero, zero + 1.0, zero, zero, zero + 1.0, zero + 1.0, zero, zero,
            inner0)
   t, *_, inner = jax.lax.fori_loop(0, last + 1, body, state)
-  return t, origin + t * direction, inner
+  return t, point(t), inner
 
 
 def _pick(flag, a, b):
   return jax.tree.map(lambda x, y: jnp.where(flag, x, y), a, b)
 
 
-@functools.partial(jax.jit, static_argnames="iterations")
-def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
+@functools.partial(jax.jit, static_argnames=("iterations", "boundary"))
+def _solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") -> StepPlan:
   dtype = jnp.result_type(problem.xi0)
   # Work relative to the stance point: smaller numbers, less float32 rounding.
   origin = problem.stance
@@ -312,41 +315,61 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   m = _reduce(problem._replace(xi0=xi0, stance=jnp.zeros_like(origin)))
   search = functools.partial(_line_search, m, iterations=iterations)
 
-  # The interior candidate: V separates by axis, so a per-axis search over
-  # the polygon's bounding box gives its minimiser there.
-  lo, hi = jnp.min(corners, axis=0), jnp.max(corners, axis=0)
-  _, interior, at_interior = search(lo, hi - lo, per_axis=True)
-
-  # Otherwise the optimum lies on the boundary, on the chain of edges that
-  # face the interior candidate, and V restricted to that chain is unimodal.
-  # Walk it from the edge of the interior candidate's projection in V's local
-  # metric: a minimiser at an edge's end points on to the neighbouring edge.
-  # Zero-length (padding) edges come last, so the walk runs modulo the others.
   n = corners.shape[0]
+  rows = [corners[i] for i in range(n)]  # reductions over corners written out (XLA:CPU)
+  lo, hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
   edges = jnp.roll(corners, -1, axis=0) - corners
-  real = jnp.sum(jnp.sum(edges**2, axis=-1) > 0)
-  metric = jnp.maximum(at_interior.curv, 1e-9 * m.curv[3] + 1e-30)
-  edge = polygon.nearest_edge(interior, corners, metric)
+  if boundary == "all":
+    # Every edge and both interior axes in one loop of N + 2 lines: the
+    # fewest sequential steps, for the latency of one solve. Line k < 2
+    # moves along axis k only, so axis k of its point is the interior's.
+    _, points, inners = search(jnp.concatenate([jnp.stack([lo, lo]), corners]),
+                               jnp.concatenate([jnp.diag(hi - lo), edges]))
+    interior, at_interior = jax.tree.map(lambda x: jnp.diagonal(x[:2]), (points, inners))
+    # The cheapest edge, chosen elementwise (no gather).
+    row = lambda x, i: jax.tree.map(lambda y: y[i], x)
+    p, inner = row(points, 2), row(inners, 2)
+    for i in range(3, n + 2):
+      better = inners.cost[i, 0] + inners.cost[i, 1] < inner.cost[0] + inner.cost[1]
+      p, inner = jnp.where(better, points[i], p), _pick(better, row(inners, i), inner)
+  elif boundary == "walk":
+    # The interior candidate: V separates by axis, so a per-axis search over
+    # the polygon's bounding box gives its minimiser there.
+    _, interior, at_interior = search(lo, hi - lo, per_axis=True)
 
-  def walk(state):
-    edge, best_p, best = state
-    t, p, inner = search(corners[edge], edges[edge])
-    better = jnp.sum(inner.cost) < jnp.sum(best.cost)
-    step = jnp.where(t >= 1, 1, jnp.where(t <= 0, -1, 0))
-    return (edge + step) % real, jnp.where(better, p, best_p), _pick(better, inner, best)
+    # Otherwise the optimum lies on the boundary, on the chain of edges that
+    # face the interior candidate, and V restricted to that chain is unimodal.
+    # Walk it from the edge of the interior candidate's projection in V's local
+    # metric: a minimiser at an edge's end points on to the neighbouring edge.
+    # Zero-length (padding) edges come last, so the walk runs modulo the others.
+    real = jnp.sum(jnp.sum(edges**2, axis=-1) > 0)
+    metric = jnp.maximum(at_interior.curv, 1e-9 * m.curv[3] + 1e-30)
+    edge = polygon.nearest_edge(interior, corners, metric)
 
-  state = (edge, interior, jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), at_interior))
-  for _ in range(min(n, _WALK)):
-    state = walk(state)
-  _, p, inner = state
+    def walk(state):
+      edge, best_p, best = state
+      t, p, inner = search(corners[edge], edges[edge])
+      better = jnp.sum(inner.cost) < jnp.sum(best.cost)
+      step = jnp.where(t >= 1, 1, jnp.where(t <= 0, -1, 0))
+      return (edge + step) % real, jnp.where(better, p, best_p), _pick(better, inner, best)
+
+    state = (edge, interior, jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), at_interior))
+    for _ in range(min(n, _WALK)):
+      state = walk(state)
+    _, p, inner = state
+  else:
+    raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
   inside = polygon.signed_distance(interior, corners) <= 0
   p = jnp.where(inside, interior, p)
   inner = _pick(inside, at_interior, inner)
-  cost = jnp.sum(inner.cost)
+  cost = inner.cost[0] + inner.cost[1]
 
   cmp0 = p + inner.d
-  gap = jnp.maximum(jnp.max((p - corners) @ inner.grad), 0.0)
-  scale = jnp.sum(m.Q + m.R + m.C) * jnp.max(hi - lo) ** 2
+  g = inner.grad
+  gap = functools.reduce(jnp.maximum, [(p[0] - q[0]) * g[0] + (p[1] - q[1]) * g[1]
+                                       for q in rows] + [0.0])
+  weights = m.Q + m.R + m.C
+  scale = (weights[0] + weights[1]) * jnp.maximum(*(hi - lo)) ** 2
   return StepPlan(
       cop=p + origin,
       cmp0=cmp0 + origin,
@@ -360,7 +383,10 @@ def _solve(problem: StepProblem, iterations: int = 10) -> StepPlan:
   )
 
 
-def solve_step(problem: StepProblem, iterations: int = 10) -> StepPlan:
+BOUNDARIES = ("walk", "all")
+
+
+def solve_step(problem: StepProblem, iterations: int = 10, boundary: str = "walk") -> StepPlan:
   """Solves Eq. 11–14 for one problem (see the module docstring).
 
   Concrete inputs are checked first (`check_problem`); under `jit` or `vmap`
@@ -370,11 +396,18 @@ def solve_step(problem: StepProblem, iterations: int = 10) -> StepPlan:
     problem: a `StepProblem`, float32 or float64 (the plan has the same dtype).
     iterations: static budget of each line search (it makes iterations + 4
       evaluations); 10 solved every one of 12 000 random test problems exactly.
+    boundary: static. "walk" (default, for batches): the interior search, then
+      a walk of at most 3 edges, one after another: the fewest evaluations.
+      "all": the interior and every edge in one loop of N + 2 lines: about 3×
+      the work in a batch, but the fewest sequential steps, so the lowest
+      latency of one jitted solve on a CPU.
   """
+  if boundary not in BOUNDARIES:
+    raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
   leaves = jax.tree.leaves(problem)
   if not any(isinstance(x, jax.core.Tracer) for x in leaves):
     problem = check_problem(problem)
-  return _solve(problem, iterations)
+  return _solve(problem, iterations, boundary)
 
 
 _VECTORS = ("xi0", "stance", "cmp_offset_max", "step_min", "step_max", "Q", "R", "C")

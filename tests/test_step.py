@@ -66,6 +66,19 @@ def test_float64_matches_quadprog():
                              atol=1e-12)
 
 
+def test_all_edges_boundary_matches_quadprog():
+  """boundary="all" (one loop over every edge, for latency) gives quadprog's plans too."""
+  problems, refs = _random_set()
+  batch = check_problem(_stack(problems[:300]))
+  plan = jax.jit(jax.vmap(functools.partial(solve_step, boundary="all")))(batch)
+  np.testing.assert_allclose(plan.footstep, np.stack([r["footstep"] for r in refs[:300]]),
+                             atol=1e-6, rtol=0)
+  np.testing.assert_allclose(plan.cost, [r["cost"] for r in refs[:300]], rtol=1e-6, atol=1e-12)
+  assert np.all(np.asarray(plan.converged))
+  with pytest.raises(ValueError, match="boundary"):
+    solve_step(jax.tree.map(lambda x: x[0], batch), boundary="every")
+
+
 def test_cop_weights_reproduce_the_cop():
   batch, plan = _plans(jnp.float64)
   assert np.all(plan.beta >= 0)
