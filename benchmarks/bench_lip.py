@@ -335,19 +335,20 @@ def main():
         f"({m['steps']} steps of dt = {float(plant.dt):g} s): wall time {m['median']:.3g} s "
         f"(median of {m['reps']}; first call, with compilation, {m['first']:.2f} s), "
         f"{m['recovered']:.1%} recovered.")
+  def slopes(rows, key):
+    """Exponents of wall time against `key`, full and bare: least squares on log-log."""
+    x = np.log([r[key] for r in rows])
+    return [np.polyfit(x, np.log([r[k] for r in rows]), 1)[0] for k in ("median", "b_median")]
+
   rows = [results[(b, args.horizon)] for b in batches]
   if len(rows) > 1:
-    x = np.log([r["batch"] for r in rows])
-    slope = np.polyfit(x, np.log([r["median"] for r in rows]), 1)[0]
-    b_slope = np.polyfit(x, np.log([r["b_median"] for r in rows]), 1)[0]
+    slope, b_slope = slopes(rows, "batch")
     print(f"- Batch sweep at {args.horizon:g} s: wall time ∝ batch^{slope:.2f} (full), "
           f"batch^{b_slope:.2f} (bare), least squares on log-log over batches "
           f"{rows[0]['batch']:,} to {rows[-1]['batch']:,}.")
   hrows = [results[(args.sweep_batch, h)] for h in horizons]
   if len(hrows) > 1:
-    x = np.log([r["horizon"] for r in hrows])
-    slope = np.polyfit(x, np.log([r["median"] for r in hrows]), 1)[0]
-    b_slope = np.polyfit(x, np.log([r["b_median"] for r in hrows]), 1)[0]
+    slope, b_slope = slopes(hrows, "horizon")
     print(f"- Horizon sweep at batch {args.sweep_batch:,}: wall time ∝ horizon^{slope:.2f} "
           f"(full), horizon^{b_slope:.2f} (bare), least squares on log-log over "
           f"{hrows[0]['horizon']:g} to {hrows[-1]['horizon']:g} s.")
