@@ -170,7 +170,10 @@ def needs_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   margin = params.trigger_margin
   outside = jnp.where(state.stepping, jnp.any(jnp.abs(offset) > plant.cmp_offset_max + margin),
                       jnp.sqrt(jnp.sum(offset**2)) > margin)
-  return state.pending | (obs.contact[0] & obs.contact[1] & outside)
+  # No new step during a swing, whatever the contact sensing says (a humanoid's
+  # swing foot leaves the ground a few control steps after lift-off is commanded).
+  swinging = state.stepping & (obs.t - state.start < params.timing.swing)
+  return state.pending | (obs.contact[0] & obs.contact[1] & outside & ~swinging)
 
 
 def begin_step(plant: LipParams, params: ControllerParams, state: ControllerState,

@@ -12,13 +12,24 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
 3. Inverse dynamics (`torques`): accelerations consistent with the floating
    base's dynamics under those forces and with the feet held, then τ.
 
-Pure JAX on `mjx.Data`; units N, N·m, m, rad. Work in progress: double
-support only (no swing yet), not wired into a command. Measured on thor_lite
-(tests/test_humanoid_control.py):
+Pure JAX on `mjx.Data`; units N, N·m, m, rad. Work in progress. Measured on
+thor_lite (tests/test_humanoid_control.py):
 - 10 s of quiet standing: no measurable CoM drift;
 - a 60 N, 0.25 s forward push on the pelvis: the peak CoM excursion is 0.59 cm
   with the DOB and 3.27 cm without it (k_d = 0);
 - the DOB's estimate late in the push is 61.3 N.
+
+`step_rollout`, the full loop with `dcmjax.controller` and a swing foot, is not
+tested yet. Under a 140 N forward push it triggers and plans a step, lifts
+the left foot, tracks the DCM reference through the swing, and lands within
+2 mm of the planned footstep (0.28, 0.15) m. It then falls in double support:
+- the plan puts ξ_f at 0.41 m, past the new foot's toe (0.38 m); the paper's
+  QP counts on CMP offsets to recover it there;
+- this controller makes none: it holds the pelvis's orientation, and the
+  robot's CMP box is zero.
+
+The next steps are to give the humanoid a CMP box through angular momentum,
+or to plan with it at zero.
 """
 
 from typing import NamedTuple
@@ -94,7 +105,7 @@ def _tilt_error(quat):
 
 
 def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, active,
-            gains: WholeBodyGains):
+            gains: WholeBodyGains, swing=None):
   """Leg torques (12,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
 
   Returns (τ, the momentum rate the distributed contact forces give, Σf + m g):
@@ -110,6 +121,10 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   - a joint PD towards the stand pose, weighted by `posture_weight`, for the
     joints the first two leave free (a swing leg);
   then τ = M q̈ + h − J_cᵀ f on the leg joints.
+
+  A foot that is not `active` follows `swing`, (position, velocity,
+  acceleration) of its sole centre, each (2, 3) for (right, left), by a PD in
+  acceleration, and stays level.
 
   Args:
     idx: `envs.humanoid.Indices`; stand_qpos: (nq,) the posture's target.
@@ -138,10 +153,38 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   tasks = [(M[:6] / mass, (contact[:6] - h[:6]) / mass, 1.0),
            (Jc * held[:, None], -drift * held, 1.0),
            (joint, posture, gains.posture_weight)]
+  if swing is not None:
+    tasks += _swing_tasks(m, d, idx, active, swing)
   normal = sum(w * A.T @ A for A, _, w in tasks) + 1e-8 * jnp.eye(m.nv, dtype=M.dtype)
   qacc = jnp.linalg.solve(normal, sum(w * A.T @ b for A, b, w in tasks))
   gravity = jnp.array([0.0, 0.0, mass * dcm.GRAVITY], f.dtype)
   return (M @ qacc + h - contact)[dadr], jnp.sum(f, axis=0) - gravity
+
+
+SWING_KP, SWING_KD = 400.0, 40.0     # 1/s², 1/s: the swing foot's position
+LEVEL_KP, LEVEL_KD = 400.0, 40.0     # the swing foot's orientation (kept level)
+
+
+def _swing_tasks(m, d, idx, active, swing):
+  """Acceleration tasks of the feet in the air: sole position, and a level sole."""
+  position, velocity, acceleration = swing
+  tasks = []
+  for k in range(2):
+    site = idx.foot_sites[k]
+    body = jnp.asarray(m.site_bodyid)[site]
+    p = d.site_xpos[site]
+    jacp, jacr = support.jac(m, d, p, body)
+    jdp, _ = support.jac_dot(m, d, p, body)
+    v = jacp.T @ d.qvel
+    want = (acceleration[k] + SWING_KP * (position[k] - p) + SWING_KD * (velocity[k] - v)
+            - jdp.T @ d.qvel)
+    R = d.site_xmat[site].reshape(3, 3)
+    tilt = 0.5 * jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    spin = jacr.T @ d.qvel
+    level = -LEVEL_KP * tilt - LEVEL_KD * spin
+    weight = jnp.where(active[k], 0.0, 1.0)
+    tasks += [(jacp.T * weight, want * weight, 1.0), (jacr.T * weight, level * weight, 1.0)]
+  return tasks
 
 
 def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None = None):
@@ -187,3 +230,84 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
         "push": state.metrics["push"], "pelvis_z": state.data.qpos[2]}
 
   return jax.lax.scan(body, (state, tracking.init_tracker()), None, length=steps)[1]
+
+
+SWING_HEIGHT = 0.06  # m, the swing foot's apex
+
+
+def _swing_reference(start, target, tau, duration):
+  """Sole position, velocity, acceleration (3,) from `start` to `target` (x-y) over `duration`.
+
+  x-y: a minimum-jerk blend; z: 64 h s³(1 − s)³, apex h at mid-swing, level
+  with the ground at both ends.
+  """
+  s = jnp.clip(tau / duration, 0.0, 1.0)
+  b, db, ddb = 10 * s**3 - 15 * s**4 + 6 * s**5, 30 * s**2 - 60 * s**3 + 30 * s**4, \
+      60 * s - 180 * s**2 + 120 * s**3
+  z = 64 * SWING_HEIGHT * s**3 * (1 - s) ** 3
+  dz = 64 * SWING_HEIGHT * (3 * s**2 * (1 - s) ** 3 - 3 * s**3 * (1 - s) ** 2)
+  ddz = 64 * SWING_HEIGHT * (6 * s * (1 - s) ** 3 - 18 * s**2 * (1 - s) ** 2 + 6 * s**3 * (1 - s))
+  delta = target - start
+  position = jnp.concatenate([start + delta * b, z[None]])
+  velocity = jnp.concatenate([delta * db, dz[None]]) / duration
+  acceleration = jnp.concatenate([delta * ddb, ddz[None]]) / duration**2
+  return position, velocity, acceleration
+
+
+def robot_params(env):
+  """The controller's view of the humanoid: mass, CoM height, control period, foot, no CMP box."""
+  from dcmjax import polygon
+  from envs import lip
+  height = float(env.stand_com_height)
+  return lip.LipParams(
+      jnp.float32(env.mass), jnp.float32(height), jnp.float32(env.dt),
+      jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1), jnp.float32),
+      jnp.zeros(2, jnp.float32), None)
+
+
+def step_rollout(env, scenario, params, horizon, max_steps=2, gains: WholeBodyGains | None = None):
+  """The full closed loop on the humanoid: `dcmjax.controller` (trigger, QPs, trajectory,
+  PI law with the DOB) and `torques`, with a swing foot that lands on the planned footstep.
+
+  Returns per control step: "t", "com", "xi", "xi_ref", "feet" (2, 2), "contact" (2,),
+  "pelvis_z", "steps", and the final controller state's step log.
+  """
+  from dcmjax import controller
+  gains = default_gains() if gains is None else gains
+  robot = robot_params(env)
+  idx = env.idx
+  stand = jnp.asarray(env.stand_qpos, jnp.float32)
+  state = env.reset(jax.random.key(0), scenario)
+  ctrl = controller.init(robot, params, state.obs, jnp.asarray(False), jnp.asarray(0), max_steps)
+  lift = state.obs.feet
+  steps = int(round(horizon / env.dt))
+
+  def body(carry, _):
+    state, ctrl, lift = carry
+    obs = state.obs
+    before = ctrl.steps
+    ctrl = jax.lax.cond(controller.needs_step(robot, params, ctrl, obs),
+                        lambda c: controller.begin_step(robot, params, c, obs), lambda c: c, ctrl)
+    lift = jnp.where(ctrl.steps > before, obs.feet, lift)
+    ctrl, command = controller.finish(robot, params, ctrl, obs)
+    omega, omega_dot = dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+    vrp = jnp.concatenate([command.cmp, command.vrp_z[None]])
+    rate = dcm.momentum_rate(obs.com, vrp, omega, env.mass, omega_dot)
+    swing_foot = 1 - ctrl.stance
+    reference = _swing_reference(lift[swing_foot], ctrl.footstep, obs.t - ctrl.start,
+                                 params.timing.swing)
+    swing = jax.tree.map(lambda x: jnp.stack([x, x]), reference)
+    tau, realised = torques(env.mjx_model, state.data, idx, rate, env.mass, stand,
+                            command.contact, gains, swing)
+    ctrl = ctrl._replace(tracker=ctrl.tracker._replace(commanded=realised))
+    state = env.step(state, tau)
+    new = state.obs
+    omega_new, _ = dcm.omega_from_height(new.com[2], new.com_vel[2])
+    return (state, ctrl, lift), {
+        "t": new.t, "com": new.com, "xi": dcm.dcm(new.com, new.com_vel, omega_new),
+        "xi_ref": ctrl.xi_ref, "feet": new.feet, "contact": new.contact,
+        "pelvis_z": state.data.qpos[2], "steps": ctrl.steps}
+
+  (_, ctrl, _), series = jax.lax.scan(body, (state, ctrl, lift), None, length=steps)
+  return series, {"step_foot": ctrl.step_foot, "step_pos": ctrl.step_pos,
+                  "step_time": ctrl.step_time}

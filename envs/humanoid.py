@@ -96,6 +96,7 @@ class HumanoidEnv:
     mujoco.mj_resetDataKeyframe(self.model, stand, self.idx.key)
     mujoco.mj_forward(self.model, stand)
     self.stand_qpos = np.array(stand.qpos)
+    self.stand_com_height = float(stand.subtree_com[0, 2])
 
   def _observe(self, d: mjx.Data, t, ldot):
     m, idx = self.mjx_model, self.idx
