@@ -39,7 +39,8 @@ import jax.numpy as jnp
 from mujoco import mjx
 from mujoco.mjx._src import support
 
-from dcmjax import dcm, tracking
+from dcmjax import controller, dcm, polygon, tracking
+from envs import lip
 
 
 class WholeBodyGains(NamedTuple):
@@ -212,7 +213,7 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
   def body(carry, _):
     state, tracker = carry
     obs = state.obs
-    omega, omega_dot = dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+    omega, omega_dot = controller.observed_omega(obs)
     ref = tracking.DCMRef(jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), height]),
                           jnp.zeros(3, obs.com.dtype), omega, omega_dot)
     out, tracker = tracking.track(pi_gains, dob, tracker, obs.com, obs.com_vel, ref, env.mass,
@@ -222,7 +223,7 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
     tracker = tracker._replace(commanded=realised)
     state = env.step(state, tau)
     new = state.obs
-    omega_new, _ = dcm.omega_from_height(new.com[2], new.com_vel[2])
+    omega_new, _ = controller.observed_omega(new)
     return (state, tracker), {
         "t": new.t, "com": new.com, "com_vel": new.com_vel,
         "xi": dcm.dcm(new.com, new.com_vel, omega_new), "xi_ref": ref.xi, "vrp": out.vrp,
@@ -242,8 +243,9 @@ def _swing_reference(start, target, tau, duration):
   with the ground at both ends.
   """
   s = jnp.clip(tau / duration, 0.0, 1.0)
-  b, db, ddb = 10 * s**3 - 15 * s**4 + 6 * s**5, 30 * s**2 - 60 * s**3 + 30 * s**4, \
-      60 * s - 180 * s**2 + 120 * s**3
+  b = 10 * s**3 - 15 * s**4 + 6 * s**5
+  db = 30 * s**2 - 60 * s**3 + 30 * s**4
+  ddb = 60 * s - 180 * s**2 + 120 * s**3
   z = 64 * SWING_HEIGHT * s**3 * (1 - s) ** 3
   dz = 64 * SWING_HEIGHT * (3 * s**2 * (1 - s) ** 3 - 3 * s**3 * (1 - s) ** 2)
   ddz = 64 * SWING_HEIGHT * (6 * s * (1 - s) ** 3 - 18 * s**2 * (1 - s) ** 2 + 6 * s**3 * (1 - s))
@@ -256,11 +258,8 @@ def _swing_reference(start, target, tau, duration):
 
 def robot_params(env):
   """The controller's view of the humanoid: mass, CoM height, control period, foot, no CMP box."""
-  from dcmjax import polygon
-  from envs import lip
-  height = float(env.stand_com_height)
   return lip.LipParams(
-      jnp.float32(env.mass), jnp.float32(height), jnp.float32(env.dt),
+      jnp.float32(env.mass), jnp.float32(env.stand_com_height), jnp.float32(env.dt),
       jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1), jnp.float32),
       jnp.zeros(2, jnp.float32), None)
 
@@ -272,7 +271,6 @@ def step_rollout(env, scenario, params, horizon, max_steps=2, gains: WholeBodyGa
   Returns per control step: "t", "com", "xi", "xi_ref", "feet" (2, 2), "contact" (2,),
   "pelvis_z", "steps", and the final controller state's step log.
   """
-  from dcmjax import controller
   gains = default_gains() if gains is None else gains
   robot = robot_params(env)
   idx = env.idx
@@ -290,7 +288,7 @@ def step_rollout(env, scenario, params, horizon, max_steps=2, gains: WholeBodyGa
                         lambda c: controller.begin_step(robot, params, c, obs), lambda c: c, ctrl)
     lift = jnp.where(ctrl.steps > before, obs.feet, lift)
     ctrl, command = controller.finish(robot, params, ctrl, obs)
-    omega, omega_dot = dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+    omega, omega_dot = controller.observed_omega(obs)
     vrp = jnp.concatenate([command.cmp, command.vrp_z[None]])
     rate = dcm.momentum_rate(obs.com, vrp, omega, env.mass, omega_dot)
     swing_foot = 1 - ctrl.stance
@@ -302,7 +300,7 @@ def step_rollout(env, scenario, params, horizon, max_steps=2, gains: WholeBodyGa
     ctrl = ctrl._replace(tracker=ctrl.tracker._replace(commanded=realised))
     state = env.step(state, tau)
     new = state.obs
-    omega_new, _ = dcm.omega_from_height(new.com[2], new.com_vel[2])
+    omega_new, _ = controller.observed_omega(new)
     return (state, ctrl, lift), {
         "t": new.t, "com": new.com, "xi": dcm.dcm(new.com, new.com_vel, omega_new),
         "xi_ref": ctrl.xi_ref, "feet": new.feet, "contact": new.contact,

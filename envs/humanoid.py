@@ -73,7 +73,7 @@ def com_state(m: mjx.Model, d: mjx.Data):
   return com, jnp.sum(mass[:, None] * vel, axis=0) / jnp.sum(mass)
 
 
-def _contact(m: mjx.Model, d: mjx.Data, corner_sites):
+def _contact(d: mjx.Data, corner_sites):
   """(2,) bool: a foot is in contact when one of its corners is within 2 mm of the floor."""
   z = d.site_xpos[corner_sites.reshape(-1), 2].reshape(2, -1)
   return jnp.any(z < 2e-3, axis=-1)
@@ -102,7 +102,7 @@ class HumanoidEnv:
     m, idx = self.mjx_model, self.idx
     com, vel = com_state(m, d)
     feet = d.site_xpos[idx.foot_sites, :2]
-    return lip.Observation(t, com, vel, feet, _contact(m, d, idx.corner_sites), ldot)
+    return lip.Observation(t, com, vel, feet, _contact(d, idx.corner_sites), ldot)
 
   def reset(self, key, scenario: lip.Scenario) -> State:
     """The stand keyframe; the scenario gives the pushes (feet and CoM come from the model)."""
