@@ -120,11 +120,15 @@ def build_parser():
   p = sub.add_parser("experiment", help="the paper's experiments on the MJX humanoid",
                      description="Runs one of the paper's experiments on the MJX humanoid and "
                      "writes DIR/summary.json and figures. dob: standing under pelvis pushes "
-                     "up to 75 N, with and without the DOB (Fig. 6, 7).")
-  p.add_argument("name", help="dob (step-forward and step-diagonal: not built yet)")
+                     "up to 75 N, with and without the DOB (Fig. 6, 7); step-forward: 140 N "
+                     "forward for 0.25 s, recovered by a reactive step (Fig. 9, 10); "
+                     "step-diagonal: 120 N forward + 110 N left (Fig. 11, 12).")
+  p.add_argument("name", help="dob, step-forward or step-diagonal")
   p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
+  p.add_argument("--video", metavar="FILE", help="step experiments: also render the rollout "
+                 "to FILE (.gif; .mp4 needs ffmpeg)")
   p.set_defaults(func=lambda args: __import__("dcmjax.experiment").experiment.run(
-      args.name, args.out))
+      args.name, args.out, args.video))
   return parser
 
 

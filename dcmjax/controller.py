@@ -51,6 +51,9 @@ class ControllerParams(NamedTuple):
                              #   the swing: ξ0 + preview·l̇_d/(mω²) (0: the paper's QP)
   plan_margin: jax.Array     # () m: the QP plans with the CMP box shrunk by this, leaving
                              #   the tracking law that much authority (ours)
+  replan_until: jax.Array    # () s: with replanning on (a loop option), the footstep is
+                             #   re-solved each control step of a swing until this much of it
+                             #   is left (ours; keep it > ln 2/ω, see `replan_step`)
 
 
 def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
@@ -62,7 +65,7 @@ def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
       timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), preview=f(0.0),
-      plan_margin=f(0.005))
+      plan_margin=f(0.005), replan_until=f(0.25))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
 
@@ -83,7 +86,7 @@ def check_params(params: ControllerParams):
     raise ValueError("timing: phase durations must be > 0")
   if np.asarray(params.trigger_margin) < 0:
     raise ValueError("trigger_margin: must be ≥ 0")
-  for name in ("preview", "plan_margin"):
+  for name in ("preview", "plan_margin", "replan_until"):
     if np.asarray(getattr(params, name)) < 0:
       raise ValueError(f"{name}: must be ≥ 0")
 
@@ -186,7 +189,10 @@ def begin_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   plans = jax.vmap(step._solve)(problems(plant, params, state, obs))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
       (state.forced < 0) | (jnp.arange(2) == state.forced))
-  stance = jnp.argmin(jnp.where(allowed, plans.cost, jnp.inf)).astype(jnp.int32)
+  # Ties (within 1e-4 of the cost: a push straight ahead) go to the right foot as
+  # stance, the left foot stepping, as in the paper's examples.
+  stance = jnp.argmin(jnp.where(allowed, plans.cost * jnp.array([1.0, 1.0 + 1e-4]),
+                                jnp.inf)).astype(jnp.int32)
   feasible = jnp.any(allowed)
   max_steps = state.step_foot.shape[0]
   start = feasible & (state.steps < max_steps)
@@ -209,16 +215,56 @@ def begin_step(plant: LipParams, params: ControllerParams, state: ControllerStat
       step_time=jnp.where(log, obs.t + params.timing.swing, state.step_time))
 
 
+def needs_replan(params: ControllerParams, state: ControllerState, obs: Observation):
+  """() bool: a swing with more than `replan_until` of it left."""
+  left = params.timing.swing - (obs.t - state.start)
+  return state.stepping & (left > params.replan_until) & (obs.t > state.start)
+
+
+def replan_step(plant: LipParams, params: ControllerParams, state: ControllerState,
+           obs: Observation) -> ControllerState:
+  """Mid-swing step adjustment (ours; the paper plans once, at lift-off).
+
+  Re-solves the current stance foot's QP from the DCM now over the swing
+  time left, and moves the footstep and the rest of the trajectory to the new
+  plan; heel strike keeps its time. A push that lasts into the swing, which
+  the plan at lift-off could not know of, then moves the footstep with it.
+  Only called where `needs_replan`; an unconverged plan changes nothing.
+
+  Late in the swing the QP no longer steers the DCM: with a = e^{ωT} < 2
+  (T < ln 2/ω ≈ 0.21 s on THOR) a CoP moved towards the DCM lowers the Eq. 12
+  cost, since through the footstep rule it moves r_cmp,f more than ξ_f. So
+  `replan_until` (default 0.25 s) stops replanning before then.
+  """
+  elapsed = obs.t - state.start
+  left = params.timing.swing - elapsed
+  problem = jax.tree.map(lambda x: x[state.stance], problems(plant, params, state, obs))
+  plan = step._solve(problem._replace(swing_time=left))
+  omega, _ = observed_omega(obs)
+  xi = dcm.dcm(obs.com, obs.com_vel, omega)
+  traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[state.stance],
+                                    plant.height, params.timing._replace(swing=left))
+  traj = traj._replace(start=traj.start + elapsed)
+  ok = plan.converged
+  log = (jnp.arange(state.step_foot.shape[0]) == state.steps - 1) & ok
+  pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+  return state._replace(traj=pick(traj, state.traj), footstep=pick(plan.footstep, state.footstep),
+                        step_pos=jnp.where(log[:, None], plan.footstep, state.step_pos))
+
+
 def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
            obs: Observation):
   """Tracks the reference (Eq. 5–9); returns (state, command)."""
   omega, omega_dot = observed_omega(obs)
-  # The reference: the step's trajectory, or rest at the support's centre.
+  # The reference: the step's trajectory up to its hold, then (or standing) rest
+  # at the centre of the feet where they are (the plan's centre, unless a foot
+  # slid).
   tau = obs.t - state.start
   sample = trajectory.sample(state.traj, tau)
   centre = jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), plant.height[None]])
-  xi_ref = jnp.where(state.stepping, sample.xi, centre)
-  xi_dot_ref = jnp.where(state.stepping, sample.xi_dot, 0.0)
+  following = state.stepping & (tau < state.traj.start[-1])
+  xi_ref = jnp.where(following, sample.xi, centre)
+  xi_dot_ref = jnp.where(following, sample.xi_dot, 0.0)
   ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, omega_dot)
   out, tracker = tracking.track(params.gains, params.dob, state.tracker, obs.com, obs.com_vel,
                                 ref, plant.mass, obs.ldot, plant.dt)
@@ -233,13 +279,17 @@ def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
   realised = dcm.momentum_rate(obs.com, jnp.concatenate([cmp, out.vrp[2:]]), omega, plant.mass,
                                omega_dot)
   command = Command(cop=cop, cmp=cmp, vrp_z=out.vrp[2], contact=contact,
-                    footstep=state.footstep)
+                    footstep=state.footstep, touchdown=state.start + params.timing.swing)
   return state._replace(tracker=tracker._replace(commanded=realised), xi_ref=xi_ref), command
 
 
 def control(plant: LipParams, params: ControllerParams, state: ControllerState,
-            obs: Observation):
-  """One whole control step for one robot (the step QPs under `lax.cond`)."""
+            obs: Observation, replan: bool = False):
+  """One whole control step for one robot (the step QPs under `lax.cond`); `replan`
+  (static) adjusts the footstep during a swing (`replan_step`)."""
   state = jax.lax.cond(needs_step(plant, params, state, obs),
                        lambda s: begin_step(plant, params, s, obs), lambda s: s, state)
+  if replan:
+    state = jax.lax.cond(needs_replan(params, state, obs),
+                         lambda s: replan_step(plant, params, s, obs), lambda s: s, state)
   return finish(plant, params, state, obs)

@@ -14,8 +14,21 @@ summary.json, per run:
   dob_peak_estimate: max |l̇_d| per axis, N;
   applied_impulse: ∫F dt per axis, N·s.
 
-`step-forward` and `step-diagonal` need the humanoid's reactive step (the
-swing leg), which is not built yet; they are refused with a clear error.
+`step-forward` (Sec. V-B.2, Fig. 9 and 10): 140 N forward on the pelvis for
+0.25 s; `step-diagonal` (Fig. 11 and 12): 120 N forward plus 110 N to the
+left, together for 0.25 s. Both from quiet stance, pushed at 0.3 s, over a
+5 s horizon, on the full loop (`dcmjax.simulate` with model humanoid: the
+trigger, the step QPs replanned during the swing, the trajectory, the PI law
+with the DOB, and `dcmjax.wholebody`). They write `summary.json` (the
+contract above, with `steps` the steps taken: `foot`, `position` where it
+landed, `start_position` where it stood before, `time` of heel strike, s),
+and, from `dcmjax simulate`, `simulate.png` (Fig. 10/12 style: x and y
+against time, and a top view), `dob.png` and `simulate.json` (every series).
+Recovered: the rollout's outcome (`dcmjax.rollout.Outcome`: at rest inside
+the support polygon at the end). Positions are world-frame x-y, m, with the
+feet starting at (0, ∓0.076) (right, left): the paper's frame.
+
+`--video FILE` also renders the rollout (`dcmjax.video`).
 """
 
 import json
@@ -112,10 +125,46 @@ def _figures(runs, out_dir):
   plt.close(fig)
 
 
-def run(name: str, out_dir: str) -> dict:
+# (magnitude N, direction deg, onset s, duration s)
+STEP_PUSHES = {"step-forward": ((140.0, 0.0, 0.3, 0.25),),
+               "step-diagonal": ((120.0, 0.0, 0.3, 0.25), (110.0, 90.0, 0.3, 0.25))}
+STEP_HORIZON = 5.0
+
+
+def run_step(name: str, out_dir: str, video: str | None = None) -> dict:
+  from dcmjax import simulate
+
+  config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
+                                   horizon=STEP_HORIZON)
+  outcome, series = simulate.run(config, out_dir, video)
+  t = series["t"]
+  steps = []
+  for _, foot, position, lift, strike in simulate._steps(outcome, config.swing):
+    before = max(int(np.searchsorted(t, lift)) - 1, 0)  # the last row before lift-off
+    steps.append({"foot": foot, "position": position.tolist(),
+                  "start_position": series["feet"][before, ("right", "left").index(foot)].tolist(),
+                  "time": strike})
+  error = np.linalg.norm(series["xi_ref"][:, :2] - series["xi"][:, :2], axis=-1)
+  finite = np.isfinite(error)
+  summary = {
+      "recovered": bool(outcome["recovered"]),
+      "steps": steps,
+      "peak_dcm_error": float(error[finite].max()) if finite.any() else None,
+      "dob_peak_estimate": np.abs(series["disturbance"]).max(axis=0).tolist(),
+      "applied_impulse": (series["push"].sum(axis=0) * float(t[1] - t[0])).tolist(),
+  }
+  with open(os.path.join(out_dir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=2, allow_nan=False)
+  print(f"wrote {out_dir}/summary.json")
+  return summary
+
+
+def run(name: str, out_dir: str, video: str | None = None) -> dict:
   if name not in EXPERIMENTS:
     raise ValueError(f"experiment: {name!r} is not one of {', '.join(EXPERIMENTS)}")
-  if name != "dob":
-    raise ValueError(f"experiment {name}: needs the humanoid's reactive step, not built yet "
-                     "(issue 4); `dcmjax simulate` runs it on the reduced-order model")
-  return run_dob(out_dir)
+  if name == "dob":
+    if video is not None:
+      raise ValueError("--video: the dob experiment renders no video (step-forward and "
+                       "step-diagonal do)")
+    return run_dob(out_dir)
+  return run_step(name, out_dir, video)

@@ -133,6 +133,7 @@ class Record(NamedTuple):
   push: jax.Array       # (3,) applied force, N
   feet: jax.Array       # (2, 2)
   contact: jax.Array    # (2,)
+  plant: dict           # what else the plant reports (the humanoid: "qpos")
 
 
 def _record(plant, env_state, ctrl_state, command):
@@ -141,30 +142,55 @@ def _record(plant, env_state, ctrl_state, command):
                 dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0]),
                 ctrl_state.xi_ref, command.cmp, env_state.metrics["cop"],
                 env_state.metrics["cmp"], ctrl_state.tracker.dob.filtered,
-                env_state.metrics["push"], obs.feet, obs.contact)
+                env_state.metrics["push"], obs.feet, obs.contact,
+                {k: v for k, v in env_state.metrics.items() if k == "qpos"})
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record"))
-def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record):
-  env = lip.LipEnv(plant)
+def _feedback(ctrl_state, env_state):
+  """The DOB's l̇_a is the rate the plant realised, where the plant reports one."""
+  rate = env_state.metrics.get("realised_rate")
+  if rate is None:
+    return ctrl_state
+  return ctrl_state._replace(tracker=ctrl_state.tracker._replace(commanded=rate))
+
+
+def as_env(plant):
+  """`envs.lip.LipParams` → `envs.lip.LipEnv`; a plant with `robot`, `reset` and `step`
+  (`LipEnv`, `dcmjax.wholebody.HumanoidPlant`) as it is."""
+  if isinstance(plant, lip.LipParams):
+    return lip.LipEnv(plant)
+  if not all(hasattr(plant, a) for a in ("robot", "reset", "step")):
+    raise TypeError(f"plant: expected LipParams or an env with robot, reset and step, "
+                    f"got {type(plant).__name__}")
+  return plant
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record", "replan"))
+def _rollout(env, params, scenarios, keys, limits, steps, max_steps, group, record, replan):
+  robot = env.robot
   batched = lambda fn, *axes: jax.vmap(fn, (None, None) + axes)
   env_state = jax.vmap(env.reset)(keys, scenarios)
   ctrl_state = batched(controller.init, 0, 0, 0, None)(
-      plant, params, env_state.obs, scenarios.step_now, scenarios.stance, max_steps)
-  mon = jax.tree.map(lambda x: jnp.broadcast_to(x, keys.shape), _monitor_init(plant.mass.dtype))
-  begin = functools.partial(batched(controller.begin_step, 0, 0), plant, params)
+      robot, params, env_state.obs, scenarios.step_now, scenarios.stance, max_steps)
+  mon = jax.tree.map(lambda x: jnp.broadcast_to(x, keys.shape), _monitor_init(robot.mass.dtype))
+  begin = functools.partial(batched(controller.begin_step, 0, 0), robot, params)
+  adjust = functools.partial(batched(controller.replan_step, 0, 0), robot, params)
 
   def body(carry, _):
     env_state, ctrl_state, mon = carry
     obs = env_state.obs
     # A fallen rollout is frozen: it asks for no more steps.
-    request = batched(controller.needs_step, 0, 0)(plant, params, ctrl_state, obs) & ~mon.fell
+    request = batched(controller.needs_step, 0, 0)(robot, params, ctrl_state, obs) & ~mon.fell
     started = _where_requested(begin, request, (ctrl_state, obs), group)
-    new_ctrl, command = batched(controller.finish, 0, 0)(plant, params, started, obs)
+    if replan:
+      request = jax.vmap(controller.needs_replan, (None, 0, 0))(params, started, obs) & ~mon.fell
+      started = _where_requested(adjust, request, (started, obs), group)
+    new_ctrl, command = batched(controller.finish, 0, 0)(robot, params, started, obs)
     new_env = jax.vmap(env.step)(env_state, command)
+    new_ctrl = jax.vmap(_feedback)(new_ctrl, new_env)
     new_env, mon = jax.vmap(_check, (None, None, 0, 0, 0, 0, 0))(
-        plant, limits, ctrl_state, env_state, mon, new_ctrl, new_env)
-    out = jax.vmap(_record, (None, 0, 0, 0))(plant, new_env, new_ctrl, command) if record else None
+        robot, limits, ctrl_state, env_state, mon, new_ctrl, new_env)
+    out = jax.vmap(_record, (None, 0, 0, 0))(robot, new_env, new_ctrl, command) if record else None
     return (new_env, new_ctrl, mon), out
 
   (env_state, ctrl_state, mon), trace = jax.lax.scan(body, (env_state, ctrl_state, mon), None,
@@ -175,13 +201,15 @@ def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, re
   return outcome, trace
 
 
-def rollout(plant: lip.LipParams, params: controller.ControllerParams, scenarios: lip.Scenario,
+def rollout(plant, params: controller.ControllerParams, scenarios: lip.Scenario,
             horizon: float, keys=None, limits: Limits = Limits(), max_steps: int = 2,
-            group: int | None = None, record: bool = False):
+            group: int | None = None, record: bool = False, replan: bool = False):
   """Runs a batch of closed-loop rollouts for `horizon` seconds.
 
   Args:
-    plant: `envs.lip.LipParams`, shared by the batch.
+    plant: `envs.lip.LipParams` (the reduced-order model), or a plant with
+      its interface (`as_env`), e.g. `dcmjax.wholebody.HumanoidPlant`; shared
+      by the batch.
     params: `ControllerParams`, shared by the batch.
     scenarios: a `Scenario` with a leading batch axis B.
     horizon: s; runs round(horizon / dt) control steps.
@@ -189,10 +217,12 @@ def rollout(plant: lip.LipParams, params: controller.ControllerParams, scenarios
     max_steps: static, the most steps a rollout may take.
     group: static, QPs solved at once (default: B/16, at least 8).
     record: static; also return a `Record` with a (B, steps) leading shape.
+    replan: static; re-solve the footstep during each swing (`controller.replan_step`).
 
   Returns:
     (Outcome with leading axis B, Record or None).
   """
+  env = as_env(plant)
   batch = scenarios.feet.shape[0]
   if batch == 0:
     raise ValueError("scenarios: the batch is empty")
@@ -200,13 +230,15 @@ def rollout(plant: lip.LipParams, params: controller.ControllerParams, scenarios
     raise ValueError(f"horizon: must be > 0, got {horizon}")
   if max_steps < 1:
     raise ValueError(f"max_steps: must be ≥ 1, got {max_steps}")
-  steps = int(round(float(horizon) / float(plant.dt)))
-  params = _cast(params, plant.mass.dtype)
+  robot = env.robot
+  steps = int(round(float(horizon) / float(robot.dt)))
+  params = _cast(params, robot.mass.dtype)
   if keys is None:
     keys = jax.vmap(jax.random.key)(jnp.arange(batch))
   group = max(8, batch // 16) if group is None else int(group)
   group = min(group, batch)
-  return _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record)
+  return _rollout(env, params, scenarios, keys, limits, steps, max_steps, group, record,
+                  bool(replan))
 
 
 def _cast(tree, dtype):
@@ -226,25 +258,30 @@ class ClosedLoop(NamedTuple):
   """Plant + controller as one environment: `reset(key, scenario)`, `step(state)`.
 
   Pure and vmappable; `outcome(state)` reads the result so far. The same
-  functions as `rollout`, with each QP pair under `lax.cond`.
+  functions as `rollout`, with each QP pair under `lax.cond`. `plant` as in
+  `rollout`.
   """
-  plant: lip.LipParams
+  plant: object
   params: controller.ControllerParams
   limits: Limits = Limits()
   max_steps: int = 2
+  replan: bool = False
 
   def reset(self, key, scenario: lip.Scenario) -> ClosedLoopState:
-    env_state = lip.LipEnv(self.plant).reset(key, scenario)
-    ctrl = controller.init(self.plant, self.params, env_state.obs, scenario.step_now,
+    env = as_env(self.plant)
+    env_state = env.reset(key, scenario)
+    ctrl = controller.init(env.robot, self.params, env_state.obs, scenario.step_now,
                            scenario.stance, self.max_steps)
-    return ClosedLoopState(env_state, ctrl, _monitor_init(self.plant.mass.dtype))
+    return ClosedLoopState(env_state, ctrl, _monitor_init(env.robot.mass.dtype))
 
   def step(self, state: ClosedLoopState) -> ClosedLoopState:
-    ctrl, command = controller.control(self.plant, self.params, state.controller, state.env.obs)
-    env = lip.LipEnv(self.plant).step(state.env, command)
-    env, mon = _check(self.plant, self.limits, state.controller, state.env, state.monitor,
-                      ctrl, env)
-    return ClosedLoopState(env, ctrl, mon)
+    env, obs = as_env(self.plant), state.env.obs
+    ctrl, command = controller.control(env.robot, self.params, state.controller, obs, self.replan)
+    env_state = env.step(state.env, command)
+    ctrl = _feedback(ctrl, env_state)
+    env_state, mon = _check(env.robot, self.limits, state.controller, state.env, state.monitor,
+                            ctrl, env_state)
+    return ClosedLoopState(env_state, ctrl, mon)
 
   def outcome(self, state: ClosedLoopState) -> Outcome:
     return _outcome(state.controller, state.monitor)

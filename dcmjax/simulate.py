@@ -21,7 +21,7 @@ import os
 
 import numpy as np
 
-MODELS = ("lip",)
+MODELS = ("lip", "humanoid")
 PAPER_PUSHES = ((120.0, 0.0, 0.1, 0.25), (110.0, 90.0, 0.1, 0.25))
 
 
@@ -29,11 +29,12 @@ PAPER_PUSHES = ((120.0, 0.0, 0.1, 0.25), (110.0, 90.0, 0.1, 0.25))
 class SimulateConfig:
   """Fig. 12's push (120 N forward + 110 N to the left, 0.25 s) unless marked as ours."""
   VARIABLE_LENGTH = ("pushes",)  # (not a field) keys of any length for cli._load_config
-  model: str = "lip"
+  model: str = "lip"           # "lip" (reduced-order) or "humanoid" (MJX, thor_lite)
   # (magnitude N, direction deg (0 = +x forward, 90 = +y left), onset s, duration s) per push
   pushes: tuple = dataclasses.field(default_factory=lambda: PAPER_PUSHES)
   horizon: float = 5.0        # s (ours)
-  dt: float = 0.005           # s, control period (ours)
+  dt: float | None = None     # s, control period; None: 0.005 (ours) for the reduced-order
+                              #   model, the model's 0.008 for the humanoid
   max_steps: int = 2          # (ours)
   ldot_noise: float = 0.0     # N, std of the l̇ measurement noise (ours)
   seed: int = 0               # PRNG seed of the noise (ours)
@@ -50,6 +51,8 @@ class SimulateConfig:
   preview: float = 0.0        # share of the DOB estimate the step QP assumes lasts the swing
                               #   (0: the paper's QP)
   plan_margin: float = 0.005  # m, CMP box shrink the QP plans with (ours)
+  replan: bool | None = None  # re-solve the footstep during the swing (ours); None: on for
+                              #   the humanoid, off (the paper) for the reduced-order model
 
 
 def _number(name, value, positive=False, nonnegative=False):
@@ -103,8 +106,16 @@ def _pushes(value):
 
 def _check_model(model):
   if model not in MODELS:
-    raise ValueError(f"model {model!r} not available yet (available: {', '.join(MODELS)}; "
-                     f"the humanoid comes later)")
+    raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
+
+
+def replans(config) -> bool:
+  """Whether the loop re-solves the footstep during a swing (`SimulateConfig.replan`)."""
+  if config.replan is None:
+    return config.model == "humanoid"
+  if not isinstance(config.replan, bool):
+    raise ValueError(f"replan: expected true, false or null, got {config.replan!r}")
+  return config.replan
 
 
 def build(config: SimulateConfig):
@@ -112,6 +123,7 @@ def build(config: SimulateConfig):
   import jax.numpy as jnp
 
   from dcmjax import controller
+  from dcmjax import rollout as rollout_lib
   from envs import lip
   from envs import push as push_lib
 
@@ -122,12 +134,24 @@ def build(config: SimulateConfig):
   _integer("seed", config.seed, 0)
   noise = _number("ldot_noise", config.ldot_noise, nonnegative=True)
   width = _number("stance_width", config.stance_width, positive=True)
-  plant = lip.default_params(dt=_number("dt", config.dt, positive=True), ldot_noise=noise,
-                             dtype=jnp.float32)
-  steps = round(float(config.horizon) / float(config.dt))
+  replans(config)
+  if config.model == "humanoid":
+    from dcmjax import wholebody
+    from envs import humanoid
+    if noise > 0:
+      raise ValueError("ldot_noise: the humanoid measures l̇ without noise (use model lip)")
+    plant = wholebody.HumanoidPlant(humanoid.HumanoidEnv())
+    if config.dt is not None and abs(float(config.dt) - float(plant.robot.dt)) > 1e-9:
+      raise ValueError(f"dt: the humanoid's control period is its model's, "
+                       f"{float(plant.robot.dt):g} s; got {config.dt}")
+  else:
+    dt = 0.005 if config.dt is None else _number("dt", config.dt, positive=True)
+    plant = lip.default_params(dt=dt, ldot_noise=noise, dtype=jnp.float32)
+  dt = float(rollout_lib.as_env(plant).robot.dt)
+  steps = round(float(config.horizon) / dt)
   if steps < 1:
     raise ValueError(f"horizon: {config.horizon} s is shorter than one control step "
-                     f"(dt = {config.dt} s)")
+                     f"(dt = {dt} s)")
   vectors = {}
   for name in ("Q", "R", "C", "step_min", "step_max"):
     value = getattr(config, name)
@@ -148,20 +172,23 @@ def build(config: SimulateConfig):
   return plant, params, scenario, pushes
 
 
-def simulate(config: SimulateConfig):
-  """Runs the scenario; returns (outcome, series): the Outcome's and the Record's fields, numpy."""
+def simulate(config: SimulateConfig, built=None):
+  """Runs the scenario; returns (outcome, series): the Outcome's and the Record's fields, numpy
+  (the humanoid's also "qpos"). `built`: `build(config)`'s result, if made already."""
   import jax
   import jax.numpy as jnp
 
   from dcmjax import rollout
 
-  plant, params, scenario, _ = build(config)
+  plant, params, scenario, _ = build(config) if built is None else built
   batched = jax.tree.map(lambda x: jnp.asarray(x)[None], scenario)
   keys = jax.random.key(int(config.seed))[None]
   outcome, rec = rollout.rollout(plant, params, batched, float(config.horizon), keys=keys,
-                                 max_steps=int(config.max_steps), record=True)
+                                 max_steps=int(config.max_steps), record=True,
+                                 replan=replans(config))
   outcome = {k: np.asarray(v)[0] for k, v in outcome._asdict().items()}
-  series = {k: np.asarray(v)[0] for k, v in rec._asdict().items()}
+  series = {k: np.asarray(v)[0] for k, v in rec._asdict().items() if k != "plant"}
+  series.update({k: np.asarray(v)[0] for k, v in rec.plant.items()})
   return outcome, series
 
 
@@ -195,7 +222,7 @@ def summary(config, outcome, series, reasons) -> str:
   push_text = " + ".join(f"{m:g} N at {d:g}° from {o:g} s for {dur:g} s"
                          for m, d, o, dur in pushes)
   reason = reasons[int(outcome["reason"])]
-  text = [f"LIP push recovery ({push_text}; horizon {float(config.horizon):g} s, "
+  text = [f"{config.model} push recovery ({push_text}; horizon {float(config.horizon):g} s, "
           f"dt {float(config.dt):g} s, l-dot noise {float(config.ldot_noise):g} N):"]
   text.append("recovered" if bool(outcome["recovered"]) else f"NOT recovered ({reason})")
   if math.isfinite(float(outcome["fall_time"])):
@@ -219,12 +246,18 @@ def summary(config, outcome, series, reasons) -> str:
   return text[0] + " " + ", ".join(text[1:]) + "."
 
 
-def run(config: SimulateConfig, out_dir: str | None):
-  """Runs the scenario, prints a summary and writes simulate.json, simulate.png and dob.png."""
+def run(config: SimulateConfig, out_dir: str | None, video: str | None = None):
+  """Runs the scenario, prints a summary and writes simulate.json, simulate.png and dob.png;
+  with `video` (the humanoid only) also that MP4 or GIF (`dcmjax.video.render`)."""
   from dcmjax import rollout
 
-  plant, params, _, pushes = build(config)
-  outcome, series = simulate(config)
+  if video is not None and config.model != "humanoid":
+    raise ValueError("--video: renders the humanoid (--model humanoid), not the point mass")
+  built = build(config)
+  plant, params, _, pushes = built
+  robot = rollout.as_env(plant).robot
+  config = dataclasses.replace(config, dt=float(robot.dt))
+  outcome, series = simulate(config, built)
   print(summary(config, outcome, series, rollout.REASONS))
   if out_dir:
     os.makedirs(out_dir, exist_ok=True)
@@ -235,16 +268,29 @@ def run(config: SimulateConfig, out_dir: str | None):
     result["steps_taken"] = [
         {"foot": foot, "position": p.tolist(), "lift_off": lift, "heel_strike": strike}
         for _, foot, p, lift, strike in _steps(outcome, float(config.swing))]
-    data = {"config": saved_config, "omega": float(plant.omega), "outcome": result,
+    data = {"config": saved_config, "omega": float(robot.omega), "outcome": result,
             "series": {k: _finite_or_none(v) for k, v in series.items()}}
     with open(os.path.join(out_dir, "simulate.json"), "w") as f:
       json.dump(data, f, allow_nan=False)
-    foot = np.asarray(plant.foot)
-    _figure(config, outcome, series, foot, rollout.REASONS, os.path.join(out_dir, "simulate.png"))
+    _figure(config, outcome, series, np.asarray(robot.foot), rollout.REASONS,
+            os.path.join(out_dir, "simulate.png"))
     _dob_figure(config, outcome, series, np.asarray(params.dob.deadband, float),
                 os.path.join(out_dir, "dob.png"))
     print(f"wrote {out_dir}/simulate.json, {out_dir}/simulate.png and {out_dir}/dob.png")
+  if video is not None:
+    render_video(plant.env.model, series, float(robot.dt), video)
   return outcome, series
+
+
+def render_video(model, series, dt, path):
+  """The humanoid's rollout as a video, the push drawn on the pelvis; stops at a fall."""
+  from dcmjax import video as video_lib
+
+  rows = len(series["t"])
+  finite = np.all(np.isfinite(series["qpos"]), axis=1)
+  end = rows if finite.all() else int(np.argmin(finite))
+  video_lib.render(model, series["qpos"][:end], path, dt=dt, push=series["push"][:end])
+  print(f"wrote {path}")
 
 
 def _until_fall(series, outcome):
@@ -297,19 +343,23 @@ def _figure(config, outcome, series, foot, reasons, path):
     ax.legend(loc="best", fontsize=7, ncol=2)
   ax.set_xlabel("time (s)")
   top = fig.add_subplot(grid[:, 1])
-  feet = series["feet"]
-  changes = [0] + [i for i in range(1, len(t)) if np.any(feet[i] != feet[i - 1])]
+  # Each foot where it stood: at the start and wherever it is in contact 5 cm
+  # or more from where it was last drawn (a humanoid's feet creep, and a swing
+  # foot is in the air).
+  feet, contact = series["feet"], series["contact"]
   names = ("right", "left")
   colors = ("tab:blue", "tab:red")
-  for n, i in enumerate(changes):
-    for f in range(2):
-      if n > 0 and np.all(feet[i, f] == feet[i - 1, f]):
+  for f in range(2):
+    drawn = None
+    for i in range(len(t)):
+      if drawn is not None and (not contact[i, f] or np.linalg.norm(feet[i, f] - drawn) < 0.05):
         continue
       corners = foot + feet[i, f]
       closed = np.vstack([corners, corners[:1]])
-      label = f"{names[f]} foot" + (" (initial)" if n == 0 else f" after t = {t[i]:.2f} s")
-      top.plot(closed[:, 0], closed[:, 1], color=colors[f], lw=1.5 if n else 1.0,
-               ls="-" if n else "--", label=label)
+      label = f"{names[f]} foot" + (" (initial)" if drawn is None else f" after t = {t[i]:.2f} s")
+      top.plot(closed[:, 0], closed[:, 1], color=colors[f], lw=1.0 if drawn is None else 1.5,
+               ls="--" if drawn is None else "-", label=label)
+      drawn = feet[i, f]
   for k, foot_name, p, _, strike in _steps(outcome, float(config.swing)):
     top.plot(*p, "x", color=colors[names.index(foot_name)], ms=9, mew=2,
              label=f"footstep {k + 1} [{p[0]:.3f}, {p[1]:.3f}]")
@@ -332,7 +382,7 @@ def _figure(config, outcome, series, foot, reasons, path):
   top.set_title("top view")
   result = "recovered" if bool(outcome["recovered"]) else reasons[int(outcome["reason"])]
   push_text = " + ".join(f"{m:g} N at {d:g}°" for m, d, _, _ in _pushes(config.pushes))
-  fig.suptitle(f"LIP closed loop (cf. paper Fig. 10/12): {push_text}: {result}, "
+  fig.suptitle(f"{config.model} closed loop (cf. paper Fig. 10/12): {push_text}: {result}, "
                f"{int(outcome['steps'])} step(s)")
   fig.savefig(path, dpi=110)
   plt.close(fig)
@@ -375,7 +425,7 @@ def _handler(args):
   overrides = {"model": args.model, "pushes": pushes, "horizon": args.horizon,
                "dt": args.dt, "max_steps": args.max_steps, "ldot_noise": args.noise}
   config = cli._load_config(SimulateConfig, args.config, overrides)
-  run(config, args.out)
+  run(config, args.out, args.video)
 
 
 def add_parser(subparsers):
@@ -386,8 +436,9 @@ def add_parser(subparsers):
       "(default: the paper's Fig. 12 push, 120 N forward + 110 N to the left at 0.1 s for "
       "0.25 s), prints the outcome and writes simulate.json, simulate.png (x, y against time "
       "and a top view) and dob.png (DOB estimate against the applied force).")
-  p.add_argument("--model", default=None, metavar="{lip}",
-                 help="plant: lip, the reduced-order model (default; the humanoid comes later)")
+  p.add_argument("--model", default=None, metavar="{lip,humanoid}",
+                 help="plant: lip, the reduced-order model (default), or humanoid, the MJX "
+                 "thor_lite")
   p.add_argument("--push", type=float, nargs=4, action="append",
                  metavar=("MAG", "DIR_DEG", "ONSET", "DURATION"),
                  help="a push: magnitude N, direction deg (0 forward, 90 left), onset s, "
@@ -398,5 +449,7 @@ def add_parser(subparsers):
   p.add_argument("--noise", type=float, help="std of the l̇ measurement noise, N (default 0)")
   p.add_argument("--config", help="JSON file overriding any SimulateConfig key by name")
   p.add_argument("--out", default="simulate", help="output folder (default ./simulate)")
+  p.add_argument("--video", metavar="FILE", help="the humanoid only: render the rollout to "
+                 "FILE (.mp4 needs ffmpeg; .gif always works)")
   p.set_defaults(func=_handler)
   return p

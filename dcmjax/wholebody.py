@@ -52,12 +52,14 @@ class WholeBodyGains(NamedTuple):
   posture_weight: jax.Array  # () weight of that task beside the dynamics and contacts
   friction: jax.Array        # () μ used for the pyramid (below the model's 1.0)
   regularisation: jax.Array  # () ε on the pyramid weights
+  moment_lever: jax.Array    # () m: the moment rows are divided by this; longer weighs the
+                             #   moment less against the force
 
 
 def default_gains(dtype=jnp.float32) -> WholeBodyGains:
   f = lambda x: jnp.asarray(x, dtype)
   return WholeBodyGains(f([400.0, 400.0, 100.0]), f([40.0, 40.0, 10.0]), f(60.0), f(4.0),
-                        f(1e-4), f(0.7), f(1e-4))
+                        f(1e-4), f(0.7), f(1e-4), f(3.0))
 
 
 def _pyramid(mu):
@@ -78,8 +80,10 @@ def distribute(force, moment, corners, com, active, gains: WholeBodyGains, itera
   arm = corners - com                                            # (C, 3)
   columns_f = jnp.broadcast_to(d, arm.shape[:1] + d.shape)       # (C, 4, 3)
   columns_m = jnp.cross(arm[:, None, :], columns_f)              # (C, 4, 3)
-  # Scale the moment rows by a typical lever arm so both rows weigh alike.
-  lever = 0.3
+  # The moment rows over a lever arm: at 3 m (default) the momentum rate, which
+  # moves the DCM, comes first; orientation gets what the feet leave (at a
+  # foot's edge a moment would take CoP authority from the DCM law).
+  lever = gains.moment_lever
   A = jnp.concatenate([columns_f, columns_m / lever], axis=-1)   # (C, 4, 6)
   A = jnp.where(active[:, None, None], A, 0.0).reshape(-1, 6).T  # (6, 4C)
   w = jnp.concatenate([force, moment / lever])
@@ -109,7 +113,8 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
             gains: WholeBodyGains, swing=None):
   """Leg torques (12,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
 
-  Returns (τ, the momentum rate the distributed contact forces give, Σf + m g):
+  Returns (τ, the momentum rate the distributed contact forces give, Σf + m g,
+  their CoP (2,) m):
   the two differ when the request is outside the friction pyramids or moves
   the CoP off the feet. That realisable rate is the DOB's l̇_a (Eq. 7);
   compared with the raw request, saturation would read as a disturbance.
@@ -159,7 +164,8 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   normal = sum(w * A.T @ A for A, _, w in tasks) + 1e-8 * jnp.eye(m.nv, dtype=M.dtype)
   qacc = jnp.linalg.solve(normal, sum(w * A.T @ b for A, b, w in tasks))
   gravity = jnp.array([0.0, 0.0, mass * dcm.GRAVITY], f.dtype)
-  return (M @ qacc + h - contact)[dadr], jnp.sum(f, axis=0) - gravity
+  cop = jnp.sum(f[:, 2:] * corners[:, :2], axis=0) / jnp.maximum(jnp.sum(f[:, 2]), 1e-6)
+  return (M @ qacc + h - contact)[dadr], jnp.sum(f, axis=0) - gravity, cop
 
 
 SWING_KP, SWING_KD = 400.0, 40.0     # 1/s², 1/s: the swing foot's position
@@ -218,8 +224,8 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
                           jnp.zeros(3, obs.com.dtype), omega, omega_dot)
     out, tracker = tracking.track(pi_gains, dob, tracker, obs.com, obs.com_vel, ref, env.mass,
                                   obs.ldot, env.dt)
-    tau, realised = torques(env.mjx_model, state.data, idx, out.momentum_rate, env.mass, stand,
-                            both, gains)
+    tau, realised, _ = torques(env.mjx_model, state.data, idx, out.momentum_rate, env.mass,
+                               stand, both, gains)
     tracker = tracker._replace(commanded=realised)
     state = env.step(state, tau)
     new = state.obs
@@ -256,7 +262,7 @@ def _swing_reference(start, target, tau, duration):
   return position, velocity, acceleration
 
 
-def robot_params(env):
+def robot_params(env) -> lip.LipParams:
   """The controller's view of the humanoid: mass, CoM height, control period, foot, no CMP box."""
   return lip.LipParams(
       jnp.float32(env.mass), jnp.float32(env.stand_com_height), jnp.float32(env.dt),
@@ -264,48 +270,69 @@ def robot_params(env):
       jnp.zeros(2, jnp.float32), None)
 
 
-def step_rollout(env, scenario, params, horizon, max_steps=2, gains: WholeBodyGains | None = None):
-  """The full closed loop on the humanoid: `dcmjax.controller` (trigger, QPs, trajectory,
-  PI law with the DOB) and `torques`, with a swing foot that lands on the planned footstep.
+@jax.tree_util.register_pytree_node_class
+class HumanoidPlant:
+  """The MJX humanoid with this whole-body controller, as the controller's plant.
 
-  Returns per control step: "t", "com", "xi", "xi_ref", "feet" (2, 2), "contact" (2,),
-  "pelvis_z", "steps", and the final controller state's step log.
+  The same interface as `envs.lip.LipEnv`: `robot` (what the controller
+  knows: `robot_params`), `reset(key, scenario)` and `step(state, command)`,
+  so `dcmjax.rollout`, capture maps and tuning run on it unchanged. A step
+  turns the `Command` (CMP and VRP height, contact, footstep, touchdown) into
+  the momentum rate of Eq. 6/8, and `torques` realises it, a foot that is
+  commanded up following `_swing_reference` from where it lifted off to the
+  footstep, landing at `touchdown`.
+
+  State: `envs.humanoid.State`, its metrics with the realised "cop", "cmp" (2,)
+  m (from the distributed contact forces), "realised_rate" (3,) N (the DOB's
+  l̇_a, read by `dcmjax.rollout`) and "qpos"; its info with "support" (the
+  support polygon of the feet in contact), "lift" (2, 2) m and "lift_time"
+  (2,) s of each foot's last lift-off, and "down" (2,) the last commanded
+  contact. A pytree: `gains` are leaves (so `jax.grad` reaches them), `env`
+  is static.
   """
-  gains = default_gains() if gains is None else gains
-  robot = robot_params(env)
-  idx = env.idx
-  stand = jnp.asarray(env.stand_qpos, jnp.float32)
-  state = env.reset(jax.random.key(0), scenario)
-  ctrl = controller.init(robot, params, state.obs, jnp.asarray(False), jnp.asarray(0), max_steps)
-  lift = state.obs.feet
-  steps = int(round(horizon / env.dt))
 
-  def body(carry, _):
-    state, ctrl, lift = carry
+  def __init__(self, env, gains: WholeBodyGains | None = None):
+    self.env = env
+    self.gains = default_gains() if gains is None else gains
+
+  def tree_flatten(self):
+    return (self.gains,), self.env
+
+  @classmethod
+  def tree_unflatten(cls, env, children):
+    return cls(env, *children)
+
+  @property
+  def robot(self) -> lip.LipParams:
+    return robot_params(self.env)
+
+  def _extend(self, state, metrics, info):
     obs = state.obs
-    before = ctrl.steps
-    ctrl = jax.lax.cond(controller.needs_step(robot, params, ctrl, obs),
-                        lambda c: controller.begin_step(robot, params, c, obs), lambda c: c, ctrl)
-    lift = jnp.where(ctrl.steps > before, obs.feet, lift)
-    ctrl, command = controller.finish(robot, params, ctrl, obs)
+    support = lip.support_polygon(self.robot.foot, obs.feet, obs.contact)
+    return state._replace(metrics={**state.metrics, **metrics, "qpos": state.data.qpos},
+                          info={**state.info, **info, "support": support})
+
+  def reset(self, key, scenario: lip.Scenario):
+    state = self.env.reset(key, scenario)
+    zero2 = jnp.zeros(2, state.obs.com.dtype)
+    return self._extend(state, {"cop": zero2, "cmp": zero2, "realised_rate": jnp.zeros(3)},
+                        {"lift": state.obs.feet, "lift_time": jnp.zeros(2), "down": state.obs.contact})
+
+  def step(self, state, command: lip.Command):
+    env, obs = self.env, state.obs
     omega, omega_dot = controller.observed_omega(obs)
     vrp = jnp.concatenate([command.cmp, command.vrp_z[None]])
     rate = dcm.momentum_rate(obs.com, vrp, omega, env.mass, omega_dot)
-    swing_foot = 1 - ctrl.stance
-    reference = _swing_reference(lift[swing_foot], ctrl.footstep, obs.t - ctrl.start,
-                                 params.timing.swing)
-    swing = jax.tree.map(lambda x: jnp.stack([x, x]), reference)
-    tau, realised = torques(env.mjx_model, state.data, idx, rate, env.mass, stand,
-                            command.contact, gains, swing)
-    ctrl = ctrl._replace(tracker=ctrl.tracker._replace(commanded=realised))
-    state = env.step(state, tau)
-    new = state.obs
-    omega_new, _ = controller.observed_omega(new)
-    return (state, ctrl, lift), {
-        "t": new.t, "com": new.com, "xi": dcm.dcm(new.com, new.com_vel, omega_new),
-        "xi_ref": ctrl.xi_ref, "feet": new.feet, "contact": new.contact,
-        "pelvis_z": state.data.qpos[2], "steps": ctrl.steps}
-
-  (_, ctrl, _), series = jax.lax.scan(body, (state, ctrl, lift), None, length=steps)
-  return series, {"step_foot": ctrl.step_foot, "step_pos": ctrl.step_pos,
-                  "step_time": ctrl.step_time}
+    lifting = state.info["down"] & ~command.contact
+    lift = jnp.where(lifting[:, None], obs.feet, state.info["lift"])
+    lift_time = jnp.where(lifting, obs.t, state.info["lift_time"])
+    swing = jax.vmap(_swing_reference, (0, None, 0, 0))(
+        lift, command.footstep, obs.t - lift_time,
+        jnp.maximum(command.touchdown - lift_time, env.dt))
+    tau, realised, cop = torques(env.mjx_model, state.data, env.idx, rate, env.mass,
+                                 jnp.asarray(env.stand_qpos, obs.com.dtype), command.contact,
+                                 self.gains, swing)
+    new = env.step(state, tau)
+    cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
+    return self._extend(new, {"cop": cop, "cmp": cmp, "realised_rate": realised},
+                        {"lift": lift, "lift_time": lift_time, "down": command.contact})

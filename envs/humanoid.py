@@ -16,8 +16,21 @@ balances only through its joint torques: nothing writes qpos or qvel after
 
 Units: m, s, kg, N, N·m. One control step is `substeps` physics steps of the
 model's timestep with the torques held.
+
+`differentiable=True` (issue 4 §9) steps a copy of the model with
+`opt.iterations = 1`, so that `jax.grad` runs through `mjx.step`. MJX's
+constraint solver (`mujoco.mjx._src.solver.solve`) makes exactly one Newton
+step when `m.opt.iterations == 1`, a Python test at trace time, and otherwise
+iterates in a `jax.lax.while_loop`, which reverse mode cannot differentiate.
+Its line search is a `scan` of `opt.ls_iterations` steps with a `cond` that
+turns the rest into no-ops once converged, so it differentiates as it is and
+`ls_iterations` stays the model's. The cost: each physics step makes one
+Newton step from the last step's contact accelerations (the warm start), not
+up to the model's 4, so the contact forces lag their converged values a little.
+Measured on thor_lite under a 40 N pelvis push: see tests/test_humanoid_grad.py.
 """
 
+import copy
 from typing import NamedTuple
 
 import jax
@@ -80,11 +93,20 @@ def _contact(d: mjx.Data, corner_sites):
 
 
 class HumanoidEnv:
-  """See the module docstring. `substeps` physics steps per control step."""
+  """See the module docstring. `substeps` physics steps per control step.
+
+  `differentiable`: one constraint-solver iteration per physics step, so that
+  reverse-mode `jax.grad` runs through `step` (`self.model` is then a copy
+  with `opt.iterations = 1`; the model passed in is left as it is).
+  """
 
   def __init__(self, model: mujoco.MjModel | None = None, spec=humanoid_model.THOR_LITE_SPEC,
-               substeps: int = 2):
+               substeps: int = 2, differentiable: bool = False):
     self.model = humanoid_model.load_model() if model is None else model
+    self.differentiable = differentiable
+    if differentiable:
+      self.model = copy.copy(self.model)
+      self.model.opt.iterations = 1  # solver.solve skips its while_loop (see the module docstring)
     self.idx = indices(self.model, spec)
     if substeps < 1:
       raise ValueError(f"substeps: must be ≥ 1, got {substeps}")

@@ -148,6 +148,7 @@ class Command(NamedTuple):
   vrp_z: jax.Array     # () the VRP's height, m (the CoM height keeps z constant)
   contact: jax.Array   # (2,) bool, desired contact
   footstep: jax.Array  # (2,) where a foot coming down lands, m
+  touchdown: jax.Array | None = None  # () s, when it lands (a swing foot's timing)
 
 
 class State(NamedTuple):
@@ -184,6 +185,11 @@ class LipEnv(NamedTuple):
   pure and `jax.vmap` over a batch of states (the params broadcast).
   """
   params: LipParams
+
+  @property
+  def robot(self) -> LipParams:
+    """What the controller knows of the plant (`dcmjax.rollout` reads it)."""
+    return self.params
 
   def reset(self, key, scenario: Scenario) -> State:
     p = self.params
