@@ -46,7 +46,10 @@ from dcmjax import capturability, controller, dcm, polygon, rollout, tracking, t
 from envs import lip, push as push_lib
 
 SPACES = ("push", "dcm")
-MODELS = ("lip",)
+MODELS = ("lip", "humanoid")
+# The plant's keys, which for the humanoid come from its model (`plant_config`).
+PLANT_KEYS = ("omega", "mass", "stance", "corners", "other_foot_corners", "cmp_offset_max",
+              "ldot_noise", "dt")
 
 
 def _foot(x, y):
@@ -93,6 +96,8 @@ class CaptureConfig:
   onset: tuple = (0.1,)                         # s [push]
   offset: tuple = (0.0, 0.4, 41)                # m: min, max, count [dcm]
   chunk: int = 0                                # scenarios per chunk; 0: from memory
+  replan: bool | None = None                    # re-solve the footstep during the swing;
+                                                #   None: on for the humanoid only
 
   VARIABLE_LENGTH = ("corners", "other_foot_corners", "duration", "onset")
 
@@ -112,13 +117,58 @@ def _values(name, values):
   return values
 
 
-def check(config: CaptureConfig):
+def _humanoid_plant():
+  from dcmjax import wholebody
+  from envs import humanoid
+  return wholebody.HumanoidPlant(humanoid.HumanoidEnv())
+
+
+def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
+  """The config with the plant's keys (`PLANT_KEYS`) of its model.
+
+  The reduced-order model takes them as given. The humanoid's are its MJCF's:
+  ω from the CoM height at stand, its mass, its feet where they stand, no CMP
+  box, its control period; a key set to anything else is an error.
+  """
+  if config.model != "humanoid":
+    return config
+  plant = _humanoid_plant() if plant is None else plant
+  robot, env = plant.robot, plant.env
+  feet = env.reset(jax.random.key(0), lip.quiet_stance(push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet
+  feet = np.round(np.asarray(feet, float), 6)
+  foot = np.asarray(robot.foot, float)
+  model = dict(omega=float(robot.omega), mass=float(robot.mass), stance=tuple(feet[0]),
+               corners=tuple(map(tuple, foot + feet[0])),
+               other_foot_corners=tuple(map(tuple, foot + feet[1])),
+               cmp_offset_max=(0.0, 0.0), ldot_noise=0.0, dt=float(robot.dt))
+  default = CaptureConfig()
+  for key, value in model.items():
+    given = getattr(config, key)
+    same = lambda a, b: np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
+    if not (same(given, value) or (np.shape(given) == np.shape(getattr(default, key))
+                                   and same(given, getattr(default, key)))):
+      raise ValueError(f"{key}: the humanoid's comes from its model ({value}); got {given}")
+  return dataclasses.replace(config, **model)
+
+
+def replans(config: CaptureConfig) -> bool:
+  if config.replan is None:
+    return config.model == "humanoid"
+  if not isinstance(config.replan, bool):
+    raise ValueError(f"replan: expected true, false or null, got {config.replan!r}")
+  return config.replan
+
+
+def check(config: CaptureConfig, plant=None):
   """ValueError naming the key for anything a sweep cannot run with."""
   if config.model not in MODELS:
-    raise ValueError(f"model: {config.model!r} is not available (models: {', '.join(MODELS)}; "
-                     "the humanoid comes with its issue)")
+    raise ValueError(f"model: {config.model!r} is not one of {', '.join(MODELS)}")
   if config.space not in SPACES:
     raise ValueError(f"space: expected one of {SPACES}, got {config.space!r}")
+  if config.model == "humanoid" and config.space != "push":
+    raise ValueError("space: the humanoid starts from its stand keyframe, so only push "
+                     "space (dcm space sets an initial DCM)")
+  replans(config)
   for name in ("omega", "mass", "swing_time", "double_support", "final_double_support", "dt",
                "horizon"):
     value = getattr(config, name)
@@ -157,20 +207,24 @@ def check(config: CaptureConfig):
   if stance.shape != (2,) or polygon.signed_distance(jnp.asarray(stance),
                                                      jnp.asarray(corners)) > 0:
     raise ValueError("stance: expected (x, y) inside corners")
-  plant, params = build(config)
+  plant, params = build(config, plant)
   controller.check_params(params)
 
 
-def build(config: CaptureConfig):
-  """The plant and controller parameters of a config (float32)."""
+def build(config: CaptureConfig, plant=None):
+  """The plant and controller parameters of a config (float32); `plant` (the humanoid's,
+  if made already) is used as it is."""
   stance = np.asarray(config.stance, float)
   corners = np.asarray(config.corners, float)
   f = lambda x: jnp.asarray(x, jnp.float32)
   try:
-    plant = lip.default_params(
-        dt=config.dt, ldot_noise=config.ldot_noise, mass=config.mass,
-        height=dcm.GRAVITY / config.omega**2, cmp_offset_max=config.cmp_offset_max)
-    plant = plant._replace(foot=f(corners - stance))
+    if config.model == "humanoid":
+      plant = _humanoid_plant() if plant is None else plant
+    else:
+      plant = lip.default_params(
+          dt=config.dt, ldot_noise=config.ldot_noise, mass=config.mass,
+          height=dcm.GRAVITY / config.omega**2, cmp_offset_max=config.cmp_offset_max)
+      plant = plant._replace(foot=f(corners - stance))
     gains = tracking.PIGains(**{k: f(v) for k, v in config.gains.items()})
     dob = tracking.DOBParams(**{k: f(v) for k, v in config.dob.items()})
   except TypeError as e:
@@ -230,7 +284,8 @@ def _chunk_size(config: CaptureConfig, total: int) -> int:
   """Scenarios per chunk: a quarter of the available memory, at most 2^16 (2^20 on GPU)."""
   if config.chunk:
     return min(config.chunk, total)
-  per_scenario = 64 * 1024  # bytes of state, buffers and outcome, generously
+  # bytes of state, buffers and outcome, generously
+  per_scenario = (1 << 20) if config.model == "humanoid" else 64 * 1024
   available = 8 << 30
   try:
     with open("/proc/meminfo") as f:
@@ -286,8 +341,13 @@ def analytic(config: CaptureConfig, directions):
 
 
 def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
-  """Runs (or resumes) a sweep and writes `out` (.npz) and its PNG; returns the arrays."""
-  check(config)
+  """Runs (or resumes) a sweep and writes `out` (.npz) and its PNG; returns the arrays.
+
+  The humanoid's plant keys are its model's (`plant_config`); the .npz's
+  config holds those."""
+  humanoid = _humanoid_plant() if config.model == "humanoid" else None
+  config = plant_config(config, humanoid)
+  check(config, humanoid)
   phases = config.swing_time + config.double_support + config.final_double_support
   if config.horizon < phases + 0.5:
     print(f"dcmjax capture: warning: horizon {config.horizon} s is shorter than a step's phases "
@@ -320,7 +380,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
     os.replace(tmp, manifest_path)
   size = manifest["chunk"]
   n_chunks = -(-total // size)
-  plant, params = build(config)
+  plant, params = build(config, humanoid)
   steps = int(round(config.horizon / config.dt))
   done, t0, ran = 0, time.perf_counter(), 0
   for c in range(n_chunks):
@@ -330,7 +390,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
       rows = np.minimum(np.arange(lo, lo + size), total - 1)  # pad the last chunk
       scen = _scenarios(config, {k: v[rows] for k, v in flat.items()})
       outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
-                                   max_steps=config.max_steps)
+                                   max_steps=config.max_steps, replan=replans(config))
       arrays = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
       _atomic_save(path, **arrays)
       ran += 1

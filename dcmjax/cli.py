@@ -96,7 +96,8 @@ def build_parser():
                      "DCM direction x offset (dcm space) through batched closed-loop rollouts; "
                      "writes an .npz map and a polar PNG. Resumable: rerun the same command "
                      "after an interruption.")
-  p.add_argument("--model", help="plant: lip (default)")
+  p.add_argument("--model", help="plant: lip (default, the reduced-order model) or humanoid "
+                 "(the MJX thor_lite; push space)")
   p.add_argument("--space", choices=("push", "dcm"), help="sweep space (default push)")
   p.add_argument("--directions", type=int, help="number of directions over 360 deg (default 72)")
   p.add_argument("--magnitude", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
