@@ -1,31 +1,44 @@
-"""Benchmark of the MJX humanoid (issue 4 §8, issue 6; work in progress): env-steps per second.
+"""Benchmark of the MJX humanoid (issue 4 §8, issue 6): env-steps per second.
 
-Times batched `envs.humanoid.HumanoidEnv` rollouts (`lax.scan` over control
-steps, vmapped over robots) physics only (zero torques) and with the standing
-controller (`dcmjax.wholebody.balance`: PI law + DOB + force distribution +
-inverse dynamics), and beside them, in the same run, MuJoCo C stepping the
-same model on one thread (`mujoco.mj_step` in a Python loop). One env-step is
-one robot advanced one control step (2 physics steps of 4 ms). Prints one
-markdown table.
+Times, for each batch size, batched rollouts of thor_lite:
+- MJX physics only: `envs.humanoid.HumanoidEnv.step` with zero torques in a
+  `fori_loop`, vmapped over robots;
+- the full stack: `dcmjax.rollout.rollout` on `dcmjax.wholebody.HumanoidPlant`
+  (trigger, step QPs with replanning, trajectory, PI law with the DOB, force
+  distribution, inverse dynamics, swing foot), pushed at 140 N forward;
+and beside them, in the same run, MuJoCo C stepping the same model
+(`mujoco.rollout`, open loop, zero controls) on every core and on one thread.
+One env-step is one robot advanced one control step (2 physics steps of
+4 ms). Controller overhead = full stack time / physics time − 1.
 
-  PYTHONPATH=. python benchmarks/bench_humanoid.py [--batches 1 64 512] [--horizon 1.0]
+`--cache-check` also times the full stack's first call in two fresh
+processes sharing one new persistent compilation cache: cold, then warm.
+
+  PYTHONPATH=. python benchmarks/bench_humanoid.py [--batches 1 64 512 4096] [--horizon 1.0]
 """
 
 import argparse
 import datetime
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
 
 from common import machine  # noqa: E402
-from dcmjax import tracking, wholebody  # noqa: E402
+from dcmjax import controller, rollout, wholebody  # noqa: E402
 from envs import humanoid, lip, push  # noqa: E402
 
 
 def timed(fn, *args, repeats=3):
+  """(first call s, median of `repeats` later calls s)."""
   t0 = time.perf_counter()
   jax.block_until_ready(fn(*args))
   first = time.perf_counter() - t0
@@ -37,51 +50,102 @@ def timed(fn, *args, repeats=3):
   return first, statistics.median(times)
 
 
+def scenarios(batch):
+  one = lip.quiet_stance(push.make_schedule([140.0, 0.0], [0.0, 0.0], [0.2, 0.0], [0.25, 1.0]))
+  return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), one)
+
+
+def physics(env, steps, batch):
+  scenario = lip.quiet_stance(push.push(0.0, 0.0, 0.0, 1.0))
+
+  @jax.jit
+  def run(keys):
+    def one(key):
+      state = env.reset(key, scenario)
+      zero = jnp.zeros(12, state.obs.com.dtype)
+      return jax.lax.fori_loop(0, steps, lambda _, s: env.step(s, zero), state).obs.com
+    return jax.vmap(one)(keys)
+  return run, jax.vmap(jax.random.key)(jnp.arange(batch))
+
+
+def full_stack(plant, horizon, batch):
+  params = controller.default_params()
+  scen = scenarios(batch)
+  run = lambda s: rollout.rollout(plant, params, s, horizon, replan=True)[0].recovered
+  return run, scen
+
+
+def mujoco_c(env, steps, batch, threads):
+  """Seconds per env-step of `mujoco.rollout` (zero controls) over `batch` robots."""
+  model = env.model
+  data = [mujoco.MjData(model) for _ in range(threads)]
+  mujoco.mj_resetDataKeyframe(model, data[0], env.idx.key)
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  state = np.empty(mujoco.mj_stateSize(model, spec))
+  mujoco.mj_getState(model, data[0], state, spec)
+  initial = np.tile(state, (batch, 1))
+  nstep = steps * env.substeps
+  control = np.zeros((batch, nstep, model.nu))
+  mj_rollout.rollout(model, data, initial, control)  # warm the pool
+  t0 = time.perf_counter()
+  mj_rollout.rollout(model, data, initial, control)
+  return (time.perf_counter() - t0) / (batch * steps)
+
+
+def cache_check(horizon):
+  """First-call seconds of a batch-64 full stack in two fresh processes sharing a new cache."""
+  code = ("import time, jax; t0 = time.perf_counter(); import bench_humanoid as b; "
+          "from dcmjax import wholebody; from envs import humanoid; "
+          f"fn, s = b.full_stack(wholebody.HumanoidPlant(humanoid.HumanoidEnv()), {horizon}, 64); "
+          "jax.block_until_ready(fn(s)); print(time.perf_counter() - t0)")
+  with tempfile.TemporaryDirectory() as cache:
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.getcwd()]))
+    out = [float(subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                                capture_output=True, text=True).stdout.split()[-1])
+           for _ in range(2)]
+  return out
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--batches", type=lambda s: int(float(s)), nargs="+", default=[1, 64, 512])
+  parser.add_argument("--batches", type=lambda s: int(float(s)), nargs="+",
+                      default=[1, 64, 512, 4096])
   parser.add_argument("--horizon", type=float, default=1.0, help="s")
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--cache-check", action="store_true")
   args = parser.parse_args()
   jax.config.update("jax_enable_x64", False)
   env = humanoid.HumanoidEnv()
+  plant = wholebody.HumanoidPlant(env)
   steps = int(round(args.horizon / env.dt))
-  scenario = lip.quiet_stance(push.push(60.0, 0.0, 0.2, 0.25))
-  pi, dob = tracking.paper_pi_gains(), tracking.paper_dob_params()
-
-  def physics(batch):
-    def one(key):
-      state = env.reset(key, scenario)
-      state = jax.lax.fori_loop(0, steps, lambda _, s: env.step(s, jnp.zeros(12)), state)
-      return state.obs.com
-    return jax.jit(jax.vmap(one)), jax.vmap(jax.random.key)(jnp.arange(batch))
-
-  def controlled(batch):
-    def one(_):
-      return wholebody.balance(env, scenario, pi, dob, args.horizon)["com"][-1]
-    return jax.jit(jax.vmap(one)), jnp.arange(batch)
-
+  threads = os.cpu_count() or 1
   rows = []
-  for name, make in (("MJX physics only", physics), ("MJX + standing controller", controlled)):
-    for batch in args.batches:
-      fn, arg = make(batch)
-      first, median = timed(fn, arg, repeats=args.repeats)
-      rows.append((name, batch, first - median, median, batch * steps / median))
-  model, data = env.model, mujoco.MjData(env.model)
-  mujoco.mj_resetDataKeyframe(model, data, env.idx.key)
-  n = steps * env.substeps * 10
-  t0 = time.perf_counter()
-  for _ in range(n):
-    mujoco.mj_step(model, data)
-  c = (time.perf_counter() - t0) / n * env.substeps
-  rows.append(("MuJoCo C physics only (1 thread)", 1, 0.0, c * steps, 1.0 / c))
+  for batch in args.batches:
+    fn, arg = physics(env, steps, batch)
+    first_p, wall_p = timed(fn, arg, repeats=args.repeats)
+    fn, arg = full_stack(plant, args.horizon, batch)
+    first_f, wall_f = timed(fn, arg, repeats=args.repeats)
+    c_all = mujoco_c(env, steps, batch, threads)
+    c_one = mujoco_c(env, steps, batch, 1)
+    rows.append((batch, first_p - wall_p, batch * steps / wall_p, first_f - wall_f,
+                 batch * steps / wall_f, wall_f / wall_p - 1.0, 1.0 / c_all, 1.0 / c_one))
   print(f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}")
-  print(f"machine: {machine()}")
-  print(f"horizon {args.horizon} s = {steps} control steps of {env.dt * 1e3:.0f} ms\n")
-  print("| run | batch | compile ≈ (s) | wall per rollout (s) | env-steps/s |")
-  print("|---|---:|---:|---:|---:|")
-  for name, batch, compile_s, wall, rate in rows:
-    print(f"| {name} | {batch:,} | {compile_s:.1f} | {wall:.4f} | {rate:.3g} |")
+  print(f"machine: {machine()}; JAX backend: {jax.default_backend()}")
+  print(f"horizon {args.horizon} s = {steps} control steps of {env.dt * 1e3:.0f} ms; "
+        f"MuJoCo C on {threads} threads and on 1\n")
+  print("| batch | MJX physics env-steps/s | full stack env-steps/s | controller overhead | "
+        f"C MuJoCo ({threads} threads) | C MuJoCo (1 thread) | full stack / C ({threads}) | "
+        "compile: physics, full stack (s) |")
+  print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+  for batch, cp, rp, cf, rf, overhead, c_all, c_one in rows:
+    print(f"| {batch:,} | {rp:.3g} | {rf:.3g} | {100 * overhead:.0f}% | {c_all:.3g} | "
+          f"{c_one:.3g} | {rf / c_all:.2f} | {cp:.0f}, {cf:.0f} |")
+  if args.cache_check:
+    cold, warm = cache_check(args.horizon)
+    print(f"\nfull stack, batch 64, first call in a fresh process: {cold:.1f} s with an empty "
+          f"persistent cache, {warm:.1f} s with it warm")
 
 
 if __name__ == "__main__":

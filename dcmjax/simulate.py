@@ -166,8 +166,11 @@ def build(config: SimulateConfig):
   params = params._replace(timing=type(params.timing)(*[jnp.asarray(t, jnp.float32)
                                                         for t in timing]))
   controller.check_params(params)
-  schedule = push_lib.make_schedule(pushes[:, 0], np.radians(pushes[:, 1]), pushes[:, 2],
-                                    pushes[:, 3])
+  # At least two pushes (the others of zero force), so that runs of one and of
+  # two pushes share a compiled program.
+  padded = np.concatenate([pushes, np.tile([[0.0, 0.0, 0.0, 1.0]], (max(0, 2 - len(pushes)), 1))])
+  schedule = push_lib.make_schedule(padded[:, 0], np.radians(padded[:, 1]), padded[:, 2],
+                                    padded[:, 3])
   scenario = lip.quiet_stance(schedule, stance_width=width, dtype=jnp.float32)
   return plant, params, scenario, pushes
 

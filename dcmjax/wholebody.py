@@ -1,4 +1,4 @@
-"""Whole-body momentum control for the MJX humanoid (issue 4, first part: standing).
+"""Whole-body momentum control for the MJX humanoid (issue 4).
 
 Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
 
@@ -9,27 +9,20 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
 2. Contact forces at the foot corners in contact, each a non-negative mix of
    the four edges of its friction pyramid: min ‖A λ − w‖² + ε‖λ‖², λ ≥ 0, by
    FISTA with a static iteration count (so it jits, vmaps and differentiates).
+   The moment rows are weighed down (`moment_lever`), so the force, which
+   moves the DCM, comes first.
 3. Inverse dynamics (`torques`): accelerations consistent with the floating
-   base's dynamics under those forces and with the feet held, then τ.
+   base's dynamics under those forces, with the feet in contact held and a
+   swing foot on its path, then τ.
 
-Pure JAX on `mjx.Data`; units N, N·m, m, rad. Work in progress. Measured on
-thor_lite (tests/test_humanoid_control.py):
-- 10 s of quiet standing: no measurable CoM drift;
-- a 60 N, 0.25 s forward push on the pelvis: the peak CoM excursion is 0.59 cm
-  with the DOB and 3.27 cm without it (k_d = 0);
-- the DOB's estimate late in the push is 61.3 N.
+`balance` is the standing loop (PI law with the DOB, no steps); `HumanoidPlant`
+wraps the humanoid and this controller as a plant for `dcmjax.rollout`, so the
+full controller (trigger, step QPs, trajectory) runs on it unchanged.
 
-`step_rollout`, the full loop with `dcmjax.controller` and a swing foot, is not
-tested yet. Under a 140 N forward push it triggers and plans a step, lifts
-the left foot, tracks the DCM reference through the swing, and lands within
-2 mm of the planned footstep (0.28, 0.15) m. It then falls in double support:
-- the plan puts ξ_f at 0.41 m, past the new foot's toe (0.38 m); the paper's
-  QP counts on CMP offsets to recover it there;
-- this controller makes none: it holds the pelvis's orientation, and the
-  robot's CMP box is zero.
-
-The next steps are to give the humanoid a CMP box through angular momentum,
-or to plan with it at zero.
+Pure JAX on `mjx.Data`; units N, N·m, m, rad. Measured on thor_lite:
+tests/test_humanoid_control.py (standing, the DOB) and
+tests/test_humanoid_step.py (the paper's step experiments); the README has
+the figures.
 """
 
 from typing import NamedTuple
@@ -236,7 +229,8 @@ def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None 
         "ldot": new.ldot, "ldot_commanded": realised, "disturbance": out.disturbance,
         "push": state.metrics["push"], "pelvis_z": state.data.qpos[2]}
 
-  return jax.lax.scan(body, (state, tracking.init_tracker()), None, length=steps)[1]
+  return jax.lax.scan(body, (state, tracking.init_tracker(state.obs.com.dtype)), None,
+                      length=steps)[1]
 
 
 SWING_HEIGHT = 0.06  # m, the swing foot's apex
@@ -314,9 +308,9 @@ class HumanoidPlant:
 
   def reset(self, key, scenario: lip.Scenario):
     state = self.env.reset(key, scenario)
-    zero2 = jnp.zeros(2, state.obs.com.dtype)
-    return self._extend(state, {"cop": zero2, "cmp": zero2, "realised_rate": jnp.zeros(3)},
-                        {"lift": state.obs.feet, "lift_time": jnp.zeros(2), "down": state.obs.contact})
+    zeros = lambda n: jnp.zeros(n, state.obs.com.dtype)
+    return self._extend(state, {"cop": zeros(2), "cmp": zeros(2), "realised_rate": zeros(3)},
+                        {"lift": state.obs.feet, "lift_time": zeros(2), "down": state.obs.contact})
 
   def step(self, state, command: lip.Command):
     env, obs = self.env, state.obs

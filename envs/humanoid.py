@@ -25,9 +25,14 @@ iterates in a `jax.lax.while_loop`, which reverse mode cannot differentiate.
 Its line search is a `scan` of `opt.ls_iterations` steps with a `cond` that
 turns the rest into no-ops once converged, so it differentiates as it is and
 `ls_iterations` stays the model's. The cost: each physics step makes one
-Newton step from the last step's contact accelerations (the warm start), not
-up to the model's 4, so the contact forces lag their converged values a little.
-Measured on thor_lite under a 40 N pelvis push: see tests/test_humanoid_grad.py.
+Newton step from the warm start (the last step's accelerations), not up to the
+model's 4. While the set of loaded contact rows stays the same the solver's
+cost is one quadratic, which that step solves. On thor_lite under
+`dcmjax.wholebody.balance` (float32, 1.5 s, a forward pelvis push of 0.25 s)
+the largest CoM difference from the default is 0 (the same rollout, bit for
+bit) at 40 N, 7 µm at 60 N and 0.4 mm at 100 N (ξ: 0, 0.2 mm, 1 cm). Under
+150 N, when the robot falls, the two rollouts diverge. Reverse mode also costs
+compile time: about 2 minutes on 2 CPU cores (tests/test_humanoid_grad.py).
 """
 
 import copy
@@ -102,6 +107,9 @@ class HumanoidEnv:
 
   def __init__(self, model: mujoco.MjModel | None = None, spec=humanoid_model.THOR_LITE_SPEC,
                substeps: int = 2, differentiable: bool = False):
+    # Equal envs share compiled programs (an env is static in jit): the bundled
+    # model by name, a model passed in by identity.
+    self._key = ("thor_lite" if model is None else id(model), spec, substeps, differentiable)
     self.model = humanoid_model.load_model() if model is None else model
     self.differentiable = differentiable
     if differentiable:
@@ -119,6 +127,12 @@ class HumanoidEnv:
     mujoco.mj_forward(self.model, stand)
     self.stand_qpos = np.array(stand.qpos)
     self.stand_com_height = float(stand.subtree_com[0, 2])
+
+  def __eq__(self, other):
+    return isinstance(other, HumanoidEnv) and self._key == other._key
+
+  def __hash__(self):
+    return hash(self._key)
 
   def _observe(self, d: mjx.Data, t, ldot):
     m, idx = self.mjx_model, self.idx

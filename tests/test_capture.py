@@ -100,7 +100,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--model", "humanoid"], "model"),
+    (["--model", "thor"], "model"),
     (["--magnitude", "-10", "100", "5"], "magnitude"),
     (["--magnitude", "0", "100", "0"], "magnitude"),
     (["--directions", "0"], "directions"),
@@ -125,3 +125,37 @@ def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
   path.write_text(json.dumps(config))
   assert cli.main(["capture", "--config", str(path), "--out", str(tmp_path / "m.npz")]) == 2
   assert message in capsys.readouterr().err
+
+
+def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_path):
+  """`--model humanoid`: the same .npz contract and PNG, its plant keys from the model;
+  no push is held without a step, 140 N forward is recovered by a step (as in the
+  step-forward experiment) and 280 N sideways is not."""
+  import jax
+  out = tmp_path / "humanoid.npz"
+  config = capture.CaptureConfig(model="humanoid", directions=4, magnitude=(0.0, 280.0, 3),
+                                 onset=(0.3,), horizon=5.0)
+  with jax.enable_x64(False):  # the humanoid runs in float32 (conftest turns x64 on)
+    result = capture.run(config, str(out), progress=False)
+  assert os.path.getsize(str(out)[:-4] + ".png") > 10_000
+  saved = json.loads(str(np.load(out)["config"]))
+  assert saved["model"] == "humanoid" and saved["cmp_offset_max"] == [0.0, 0.0]
+  assert abs(saved["dt"] - 0.008) < 1e-9
+  assert result["recovered"].shape == (4, 3)
+  directions, magnitudes = result["direction"], result["magnitude"]
+  forward = np.argmin(np.abs(directions))
+  assert result["recovered"][:, 0].all()                        # no push
+  assert (result["steps"][:, 0] == 0).all()
+  # 140 N forward (beyond the 0-step bound): recovered with a step.
+  assert magnitudes[1] > result["analytic_zero_step_magnitude"][forward]
+  assert result["recovered"][forward, 1] and result["steps"][forward, 1] >= 1
+  left = np.argmin(np.abs(directions - np.pi / 2))
+  assert not result["recovered"][left, 2]                        # 280 N sideways: falls
+
+
+@pytest.mark.parametrize("override, key", [
+    ({"space": "dcm"}, "space"), ({"omega": 4.0}, "omega"), ({"dt": 0.01}, "dt")])
+def test_humanoid_map_rejects_keys_its_model_fixes(override, key, tmp_path):
+  config = capture.CaptureConfig(model="humanoid", **override)
+  with pytest.raises(ValueError, match=key):
+    capture.run(config, str(tmp_path / "x.npz"), progress=False)

@@ -77,5 +77,5 @@ def test_dob_experiment_writes_the_summary_contract(tmp_path, capsys):
   np.testing.assert_allclose(summary["with_dob"]["dob_peak_estimate"][0], 75.0, rtol=0.1)
   assert (tmp_path / "dob.png").stat().st_size > 10_000
   assert (tmp_path / "dcm.png").stat().st_size > 10_000
-  assert cli.main(["experiment", "step-forward", "--out", str(tmp_path)]) == 2
-  assert "reactive step" in capsys.readouterr().err
+  assert cli.main(["experiment", "dob", "--out", str(tmp_path), "--video", "x.gif"]) == 2
+  assert "--video" in capsys.readouterr().err

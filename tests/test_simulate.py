@@ -150,7 +150,7 @@ def test_steps_in_the_json_and_series(step_run):
 @pytest.mark.parametrize("argv, message", [
     (["--push", "-5", "0", "0.1", "0.25"], "magnitude"),
     (["--push", "10", "0", "0.1", "0"], "duration"),
-    (["--model", "humanoid"], "not available yet"),
+    (["--model", "thor"], "not one of"),
     (["--config", "/nonexistent/c.json"], "cannot read"),
     (["--horizon", "0"], "horizon"),
     (["--max-steps", "0"], "max_steps"),
@@ -165,7 +165,7 @@ def test_bad_input_is_a_clear_error(argv, message, tmp_path):
 @pytest.mark.parametrize("values, message", [
     ({"pushes": [[120, 0, 0.1]]}, "4 numbers"),
     ({"pushes": []}, "pushes"),
-    ({"model": "thor"}, "not available yet"),
+    ({"model": "thor"}, "not one of"),
     ({"Q": [1, 2, 3]}, "Q"),
     ({"push": [[1, 0, 0, 1]]}, "unknown config key"),
     ({"trigger_margin": -0.1}, "trigger_margin"),
@@ -182,12 +182,14 @@ def test_config_file_sets_pushes_and_flags_win(tmp_path, monkeypatch):
   path.write_text(json.dumps({"pushes": [[50, 180, 0.2, 0.1]], "horizon": 9.0, "Q": [0.01, 0.01],
                               "ldot_noise": 2.0}))
   seen = []
-  monkeypatch.setattr(simulate, "run", lambda config, out: seen.append((config, out)))
+  monkeypatch.setattr(simulate, "run", lambda config, out, video: seen.append((config, out)))
   _main(["simulate", "--config", str(path), "--horizon", "1.0", "--out", "somewhere"])
   config, out = seen[0]
   assert out == "somewhere" and config.horizon == 1.0 and config.Q == (0.01, 0.01)
   assert config.ldot_noise == 2.0 and config.model == "lip"
   plant, _, scenario, pushes = simulate.build(config)
   np.testing.assert_allclose(pushes, [[50, 180, 0.2, 0.1]])
-  np.testing.assert_allclose(np.asarray(scenario.push.direction), [np.pi])
+  # Padded to two pushes, the second of zero force.
+  np.testing.assert_allclose(np.asarray(scenario.push.direction), [np.pi, 0.0])
+  np.testing.assert_allclose(np.asarray(scenario.push.magnitude), [50.0, 0.0])
   np.testing.assert_allclose(np.asarray(plant.ldot_noise), [2.0, 2.0, 2.0])

@@ -1,0 +1,89 @@
+"""The humanoid's reactive steps: the paper's two step experiments, end to end.
+
+Both experiments run through `dcmjax experiment` (one compiled program for
+the two: equal envs and padded push schedules). The checks compare with the
+paper's outcomes (Sec. V-B.2): a 140 N forward push is recovered by one step
+of the left foot forward; 120 N forward + 110 N left, by a forward, inward
+step of the right foot (paper: [0.395, −0.053] m) first.
+"""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from dcmjax import cli
+
+
+@pytest.fixture(scope="module")
+def experiments(tmp_path_factory):
+  out = {}
+  for name in ("step-forward", "step-diagonal"):
+    folder = tmp_path_factory.mktemp(name)
+    with jax.enable_x64(False):  # the humanoid runs in float32 (conftest turns x64 on)
+      assert cli.main(["experiment", name, "--out", str(folder)]) == 0
+    with open(folder / "summary.json") as f:
+      summary = json.load(f)
+    with open(folder / "simulate.json") as f:
+      series = {k: np.asarray(v, float) for k, v in json.load(f)["series"].items()
+                if k in ("t", "feet", "contact", "qpos", "push")}
+    out[name] = (folder, summary, series)
+  return out
+
+
+def test_summaries_follow_the_contract(experiments):
+  for name, (folder, summary, _) in experiments.items():
+    assert {"recovered", "steps", "peak_dcm_error", "dob_peak_estimate",
+            "applied_impulse"} <= set(summary), name
+    assert isinstance(summary["recovered"], bool)
+    for step in summary["steps"]:
+      assert step["foot"] in ("left", "right")
+      assert len(step["position"]) == 2 and len(step["start_position"]) == 2
+      assert step["time"] > 0
+    assert len(summary["dob_peak_estimate"]) == 3
+    for figure in ("simulate.png", "dob.png"):
+      assert (folder / figure).stat().st_size > 10_000, (name, figure)
+  # 140 N for 0.25 s is 35 N·s (the control steps that overlap the push).
+  impulse = experiments["step-forward"][1]["applied_impulse"]
+  np.testing.assert_allclose(impulse, [35.0, 0.0, 0.0], atol=0.5)
+
+
+def test_forward_push_is_recovered_by_one_forward_step_of_the_left_foot(experiments):
+  summary = experiments["step-forward"][1]
+  assert summary["recovered"]
+  assert [s["foot"] for s in summary["steps"]] == ["left"]
+  step = summary["steps"][0]
+  np.testing.assert_allclose(step["start_position"], [0.0, 0.076], atol=0.01)
+  # Forward by more than a foot length (paper: 0.40 m), and outward.
+  assert 0.3 < step["position"][0] < 0.65
+  assert step["position"][1] > 0.076
+  assert summary["dob_peak_estimate"][0] > 100.0  # the observer sees the 140 N push
+
+
+def test_diagonal_push_starts_with_a_forward_inward_step_of_the_right_foot(experiments):
+  summary = experiments["step-diagonal"][1]
+  assert summary["recovered"]
+  first = summary["steps"][0]
+  assert first["foot"] == "right"
+  np.testing.assert_allclose(first["start_position"], [0.0, -0.076], atol=0.01)
+  assert 0.3 < first["position"][0] < 0.55                  # paper: 0.395
+  assert -0.076 < first["position"][1] < 0.0                 # inward; paper: −0.053
+
+
+def test_swing_feet_land_where_the_steps_say(experiments):
+  """Where the swing foot touches down, within 0.1 s of the planned heel
+  strike, is the step's position (the swing-foot tracking), and no foot is in
+  the air at the end. Forward push only: under the diagonal push the stance
+  foot slides sideways late in the first swing and the swing foot lands
+  about 10 cm short (an open defect, in the README)."""
+  _, summary, series = experiments["step-forward"]
+  t, feet, contact = series["t"], series["feet"], series["contact"].astype(bool)
+  for step in summary["steps"]:
+    k = ("right", "left").index(step["foot"])
+    near = np.nonzero(contact[:, k] & (np.abs(t - step["time"]) < 0.1))[0]
+    assert near.size  # down within 0.1 s of the planned heel strike
+    np.testing.assert_allclose(feet[near[0], k], step["position"], atol=0.02)
+  assert contact[-1].all()
+  assert np.isfinite(series["qpos"]).all()
+  assert series["qpos"][:, 2].min() > 0.7  # the pelvis never drops: no fall
