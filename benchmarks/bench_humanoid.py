@@ -1,13 +1,16 @@
 """Benchmark of the MJX humanoid (issue 4 §8, issue 6): env-steps per second.
 
 Times, for each batch size, batched rollouts of thor_lite:
-- MJX physics only: `envs.humanoid.HumanoidEnv.step` with zero torques in a
-  `fori_loop`, vmapped over robots;
+- MJX physics only: `envs.humanoid.HumanoidEnv.step` in a `fori_loop`,
+  vmapped over robots, with a joint PD to the stand pose plus the bias
+  forces, so the robot stands on its 8 corner contacts (zero torques would
+  time a robot that falls through the floor, with no contact to solve);
 - the full stack: `dcmjax.rollout.rollout` on `dcmjax.wholebody.HumanoidPlant`
   (trigger, step QPs with replanning, trajectory, PI law with the DOB, force
   distribution, inverse dynamics, swing foot), pushed at 140 N forward;
 and beside them, in the same run, MuJoCo C stepping the same model
-(`mujoco.rollout`, open loop, zero controls) on every core and on one thread.
+(`mujoco.rollout`, open loop, the stand pose's gravity torques held) on every
+core and on one thread.
 One env-step is one robot advanced one control step (2 physics steps of
 4 ms). Controller overhead = full stack time / physics time − 1.
 
@@ -56,16 +59,23 @@ def scenarios(batch):
 
 
 def physics(env, steps, batch):
-  scenario = lip.quiet_stance(push.push(0.0, 0.0, 0.0, 1.0))
+  """The physics-only rollout and its input: vmapped over scenarios, not over unused keys
+  (a vmap over an input the body ignores computes one robot, not `batch`)."""
+
+  idx, stand = env.idx, jnp.asarray(env.stand_qpos, jnp.float32)
+
+  def hold(state):  # N·m: a stiff joint PD with the bias forces
+    d = state.data
+    return (300.0 * (stand[idx.qadr] - d.qpos[idx.qadr]) - 20.0 * d.qvel[idx.dadr]
+            + d.qfrc_bias[idx.dadr])
 
   @jax.jit
-  def run(keys):
-    def one(key):
-      state = env.reset(key, scenario)
-      zero = jnp.zeros(12, state.obs.com.dtype)
-      return jax.lax.fori_loop(0, steps, lambda _, s: env.step(s, zero), state).obs.com
-    return jax.vmap(one)(keys)
-  return run, jax.vmap(jax.random.key)(jnp.arange(batch))
+  def run(scen):
+    def one(scenario):
+      state = env.reset(jax.random.key(0), scenario)
+      return jax.lax.fori_loop(0, steps, lambda _, s: env.step(s, hold(s)), state).obs.com
+    return jax.vmap(one)(scen)
+  return run, scenarios(batch)
 
 
 def full_stack(plant, horizon, batch):
@@ -76,7 +86,9 @@ def full_stack(plant, horizon, batch):
 
 
 def mujoco_c(env, steps, batch, threads):
-  """Seconds per env-step of `mujoco.rollout` (zero controls) over `batch` robots."""
+  """Seconds per env-step of `mujoco.rollout` over `batch` robots (at most 256 a thread:
+  C's rate does not depend on the batch)."""
+  batch = min(batch, 256 * threads)
   model = env.model
   data = [mujoco.MjData(model) for _ in range(threads)]
   mujoco.mj_resetDataKeyframe(model, data[0], env.idx.key)
@@ -85,7 +97,9 @@ def mujoco_c(env, steps, batch, threads):
   mujoco.mj_getState(model, data[0], state, spec)
   initial = np.tile(state, (batch, 1))
   nstep = steps * env.substeps
+  mujoco.mj_forward(model, data[0])
   control = np.zeros((batch, nstep, model.nu))
+  control[..., env.idx.actuators] = data[0].qfrc_bias[env.idx.dadr]  # gravity held at stand
   mj_rollout.rollout(model, data, initial, control)  # warm the pool
   t0 = time.perf_counter()
   mj_rollout.rollout(model, data, initial, control)

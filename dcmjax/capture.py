@@ -414,12 +414,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   return result
 
 
-def figure(result: dict, config: CaptureConfig, path: str):
-  """A polar map: angle = direction, radius = magnitude or offset; green = recovered."""
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
+def _draw(fig, ax, result: dict, config: CaptureConfig, title: str):
+  """One polar map on `ax`: angle = direction, radius = magnitude or offset; green = recovered."""
   radial = "magnitude" if config.space == "push" else "offset"
   directions = result["direction"]  # the analytic curves keep every direction
   theta, radius = directions, result[radial]
@@ -435,8 +431,6 @@ def figure(result: dict, config: CaptureConfig, path: str):
       recovered = np.moveaxis(recovered, 0, axis)
       coords = (theta if axis == 0 else radius)[:keep].reshape(-1, k).mean(1)
       theta, radius = (coords, radius) if axis == 0 else (theta, coords)
-  fig = plt.figure(figsize=(6.5, 6))
-  ax = fig.add_subplot(projection="polar")
   dth = 2 * np.pi / theta.size
   dr = radius[1] - radius[0] if radius.size > 1 else 1.0
   edges_t = np.append(theta - dth / 2, theta[-1] + dth / 2)
@@ -456,8 +450,56 @@ def figure(result: dict, config: CaptureConfig, path: str):
             label="analytic bound without a step")
     unit = "push magnitude (N)"
   ax.set_ylim(0, edges_r[-1])
-  ax.set_title(f"capture map, {config.model}, {config.space} space\nradius: {unit}", fontsize=10)
+  ax.set_title(f"{title}\nradius: {unit}", fontsize=10)
   ax.legend(loc="lower left", bbox_to_anchor=(-0.1, -0.12), fontsize=8)
   fig.colorbar(mesh, ax=ax, shrink=0.7, label="fraction recovered")
+
+
+def figure(result: dict, config: CaptureConfig, path: str):
+  """The polar map of one sweep as a PNG."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig = plt.figure(figsize=(6.5, 6))
+  _draw(fig, fig.add_subplot(projection="polar"), result, config,
+        f"capture map, {config.model}, {config.space} space")
   fig.savefig(path, dpi=120, bbox_inches="tight")
+  plt.close(fig)
+
+
+def load(path: str):
+  """(result dict, CaptureConfig) of a map .npz; ValueError if it is not one."""
+  try:
+    with np.load(path) as data:
+      result = {k: data[k] for k in data.files}
+    config = CaptureConfig(**json.loads(str(result["config"])))
+  except (OSError, KeyError, ValueError, TypeError) as e:
+    raise ValueError(f"{path}: not a capture map .npz ({e})") from None
+  return result, config
+
+
+def compare(paths, out: str):
+  """Maps over the same grid side by side in one PNG (e.g. the humanoid beside the
+  reduced-order model), with each one's recovered share; ValueError if the grids differ."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  maps = [load(p) for p in paths]
+  first, config0 = maps[0]
+  for (result, config), path in zip(maps[1:], paths[1:]):
+    axes = grid(config0)
+    if config.space != config0.space or any(
+        k not in result or result[k].shape != v.shape or not np.allclose(result[k], v)
+        for k, v in axes.items()):
+      raise ValueError(f"{path}: not over the same grid as {paths[0]} (space, directions, "
+                       "magnitudes or offsets, durations, onsets)")
+  fig = plt.figure(figsize=(6.5 * len(maps), 6))
+  for i, (result, config) in enumerate(maps):
+    share = 100 * float(np.mean(result["recovered"]))
+    _draw(fig, fig.add_subplot(1, len(maps), i + 1, projection="polar"), result, config,
+          f"{config.model}: {share:.0f}% recovered")
+  fig.suptitle(f"capture maps over the same pushes ({config0.space} space)")
+  fig.savefig(out, dpi=110, bbox_inches="tight")
   plt.close(fig)

@@ -65,6 +65,12 @@ def _capture(args):
         f"wrote {out} and {out[:-4]}.png")
 
 
+def _compare(args):
+  from dcmjax import capture
+  capture.compare(args.maps, args.out)
+  print(f"wrote {args.out}")
+
+
 def build_parser():
   parser = argparse.ArgumentParser(
       prog="dcmjax", description="DCM push recovery (PI law, DOB, reactive-step QP) in JAX.")
@@ -114,6 +120,14 @@ def build_parser():
   p.add_argument("--out", default="capture.npz", help="output .npz (default ./capture.npz)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
   p.set_defaults(func=_capture)
+
+  p = sub.add_parser("compare", help="capture maps over the same grid, side by side",
+                     description="Draws capture maps (.npz from `dcmjax capture`) over the "
+                     "same pushes side by side in one PNG, e.g. the humanoid beside the "
+                     "reduced-order model.")
+  p.add_argument("maps", nargs="+", help="capture .npz files")
+  p.add_argument("--out", default="compare.png", help="output PNG (default ./compare.png)")
+  p.set_defaults(func=_compare)
 
   from dcmjax import simulate
   simulate.add_parser(sub)

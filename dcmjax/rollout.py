@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dcmjax import controller, dcm, polygon
 from envs import lip
@@ -226,6 +227,7 @@ def rollout(plant, params: controller.ControllerParams, scenarios: lip.Scenario,
   batch = scenarios.feet.shape[0]
   if batch == 0:
     raise ValueError("scenarios: the batch is empty")
+  _check_finite(scenarios)
   if not horizon > 0:
     raise ValueError(f"horizon: must be > 0, got {horizon}")
   if max_steps < 1:
@@ -239,6 +241,19 @@ def rollout(plant, params: controller.ControllerParams, scenarios: lip.Scenario,
   group = min(group, batch)
   return _rollout(env, params, scenarios, keys, limits, steps, max_steps, group, record,
                   bool(replan))
+
+
+def _check_finite(scenarios: lip.Scenario):
+  """ValueError naming a scenario field with NaN or inf (concrete arrays only: under a
+  trace, values are unknown)."""
+  for path, leaf in jax.tree_util.tree_leaves_with_path(scenarios):
+    if isinstance(leaf, jax.core.Tracer) or not jnp.issubdtype(jnp.result_type(leaf), jnp.floating):
+      continue
+    bad = ~np.isfinite(np.asarray(leaf))
+    if bad.any():
+      row = int(np.argwhere(bad)[0][0])
+      raise ValueError(f"scenarios{jax.tree_util.keystr(path)}: NaN or inf (first in "
+                       f"scenario {row})")
 
 
 def _cast(tree, dtype):

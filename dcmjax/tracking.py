@@ -26,10 +26,15 @@ class PIGains(NamedTuple):
 
 
 class DOBParams(NamedTuple):
-  """Momentum disturbance observer (Sec. III). Paper: deadband (3, 5, 20) N, k_d = 0.7 in z."""
+  """Momentum disturbance observer (Sec. III). Paper: deadband (3, 5, 20) N, k_d = 0.7 in z.
+
+  `smoothing` (ours) softens the deadband's corners for gradients (`dob_estimate`);
+  None, the default, is the paper's hard deadband.
+  """
   cutoff: jax.Array    # () or (3,) low-pass cutoff, Hz
   deadband: jax.Array  # (3,) N
   k_d: jax.Array       # (3,) gain on the estimate (0 disables the DOB)
+  smoothing: jax.Array | None = None  # () or (3,) N, width of the softened corners
 
 
 class PIState(NamedTuple):
@@ -132,9 +137,23 @@ def dob_update(params: DOBParams, state: DOBState, measured_ldot, commanded_ldot
 
 
 def dob_estimate(params: DOBParams, state: DOBState):
-  """l̇_d (3,) N: the filtered estimate through the deadband, sign(x)·max(|x| − db, 0)."""
-  filtered = state.filtered
-  return jnp.sign(filtered) * jnp.maximum(jnp.abs(filtered) - params.deadband, 0.0)
+  """l̇_d (3,) N: the filtered estimate x through the deadband db.
+
+  Hard (`smoothing` None, the paper): sign(x)·max(|x| − db, 0), whose derivative
+  jumps where |x| = db. Smoothed, with width s (N): each max(·, 0) becomes
+  s·softplus(·/s),
+
+      s·softplus((x − db)/s) − s·softplus((−x − db)/s),
+
+  odd in x, C^∞ in x and db; it differs from the hard deadband by less than
+  s·(e^{−||x| − db|/s} + e^{−(|x| + db)/s}) (about s·ln 2 at |x| = db), so s → 0
+  gives the hard one.
+  """
+  x, db = state.filtered, params.deadband
+  if params.smoothing is None:
+    return jnp.sign(x) * jnp.maximum(jnp.abs(x) - db, 0.0)
+  s = params.smoothing
+  return s * (jax.nn.softplus((x - db) / s) - jax.nn.softplus((-x - db) / s))
 
 
 def dob_vrp_term(params: DOBParams, estimate, mass, omega):

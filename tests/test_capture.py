@@ -1,5 +1,6 @@
 """Capture maps: against capturability theory, the .npz contract, resuming, bad input."""
 
+import dataclasses
 import json
 import os
 
@@ -151,6 +152,19 @@ def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_p
   assert result["recovered"][forward, 1] and result["steps"][forward, 1] >= 1
   left = np.argmin(np.abs(directions - np.pi / 2))
   assert not result["recovered"][left, 2]                        # 280 N sideways: falls
+  # Beside the reduced-order model over the same pushes (`dcmjax compare`).
+  lip_map = tmp_path / "lip.npz"
+  lip_config = capture.CaptureConfig(directions=4, magnitude=(0.0, 280.0, 3), onset=(0.3,),
+                                     horizon=5.0)
+  lip_result = capture.run(lip_config, str(lip_map), progress=False)
+  assert lip_result["recovered"][forward, 1]  # the point mass holds 140 N forward too
+  assert cli.main(["compare", str(lip_map), str(out), "--out", str(tmp_path / "pair.png")]) == 0
+  assert os.path.getsize(tmp_path / "pair.png") > 20_000
+  other = capture.run(dataclasses.replace(lip_config, directions=3), str(tmp_path / "o.npz"),
+                      progress=False)
+  assert other["recovered"].shape == (3, 3)
+  with pytest.raises(ValueError, match="same grid"):
+    capture.compare([str(lip_map), str(tmp_path / "o.npz")], str(tmp_path / "bad.png"))
 
 
 @pytest.mark.parametrize("override, key", [

@@ -225,6 +225,14 @@ def test_bad_rollout_input():
     rollout.rollout(PLANT, PARAMS, pushes([1.0], [0.0]), 1.0, max_steps=0)
   with pytest.raises(ValueError, match="empty"):
     rollout.rollout(PLANT, PARAMS, jax.tree.map(lambda x: x[:0], pushes([1.0], [0.0])), 1.0)
+  with pytest.raises(ValueError, match="push magnitude: contains NaN"):
+    pushes([float("nan")], [0.0])
+  nan_com = pushes([1.0, 1.0], [0.0, 0.0])
+  nan_com = nan_com._replace(com=nan_com.com.at[1, 0].set(jnp.nan))
+  with pytest.raises(ValueError, match=r"com.*NaN.*scenario 1"):
+    rollout.rollout(PLANT, PARAMS, nan_com, 1.0)
+  with pytest.raises(TypeError, match="plant"):
+    rollout.rollout("thor", PARAMS, pushes([1.0], [0.0]), 1.0)
   with pytest.raises(ValueError, match="step_min"):
     controller.check_params(PARAMS._replace(step_min=jnp.array([0.0, 0.7])))
   with pytest.raises(ValueError, match="Q"):

@@ -1,0 +1,853 @@
+"""Gain tuning through differentiable push-recovery rollouts (issue 5).
+
+`make_loss("lip")` gives `(loss, params0)`: `loss(params)` is a pure scalar
+function of a `Gains` pytree in natural units (1/s, Hz, N, m), and `params0`
+the paper's gains. `fit` descends its gradient (optax Adam in log space);
+`cma_es` and `random_search` are the zeroth-order baselines on the same
+rollout budget; `run` (`dcmjax tune`) tunes, compares on held-out pushes and
+writes gains.json, result.json and loss curves; `load_gains` reads a
+gains.json onto a `ControllerParams`.
+
+The rollout. Each scenario is quiet double stance and one push, drawn from a
+seeded distribution (`PushDistribution`: magnitude, direction, onset,
+duration), run for `horizon` s under the controller of `dcmjax.controller`
+on the reduced-order plant (`envs.lip`). It is `rollout.rollout`'s loop with
+one change that makes it reverse-differentiable: the step QPs of the whole
+batch run under one `lax.cond`, taken at the control steps where some
+scenario asks for a step (a handful of a rollout's hundreds), and a scenario
+takes their result only where it asked (`_simulate`; the outcome equals
+`rollout.rollout`'s). A rollout that falls keeps its last observation, so
+its terms stay finite.
+
+The loss: the mean over the B scenarios of Σ_i w_i J_i, with, per scenario
+over the horizon T (means over its N = T/dt control steps; x-y throughout):
+
+  J_dcm  = (1/T)∫ |ξ_r − ξ|² dt           m²  DCM tracking error (Eq. 5's error),
+                                              w = 1e4 /m² (so cm²);
+  J_vrp  = (1/T)∫ |l̇_r / (m g)|² dt       1   VRP effort: the commanded horizontal
+                                              momentum rate l̇_r = mω²(x − r_vrp)
+                                              (Eq. 6), in body weights; w = 10;
+  J_cop  = (1/T)∫ |r_cmp − r_cop|² dt      m²  CoP effort: the realised CMP's offset
+                                              from the CoP, the torque about the CoM
+                                              (Eq. 4: [τ_y, −τ_x]/(mg)); w = 1e4 /m²;
+  J_step = Σ_k |p_k − p_k⁻|²               m²  step length: each footstep p_k against
+                                              where that foot stood; w = 10 /m²;
+  J_fall = (1/T)∫ s·softplus((d − b)/s) dt  m   falling surrogate: d the DCM's distance
+                                              outside the support polygon, b = 0.3 m
+                                              the capture bound (a recovering step
+                                              keeps d below it), s = 0.02 m; a fall
+                                              (d > 1 m) freezes d there for the rest
+                                              of the horizon; w = 100 /m.
+
+`Weights` holds the weights, `LossConfig` b and s. The DOB's deadband is
+smoothed (`tracking.dob_estimate`, width `smoothing`, 1 N) inside the loss.
+
+Gradients. The loss is piecewise smooth in the gains: the discrete events
+(the step trigger's control step, the QP's choice of stance foot, the fall's
+control step) are piecewise constant in them, and `jax.grad` gives the
+derivative within a piece, the pathwise one. So the trigger margin, which
+enters only the trigger's comparison, has a zero gradient: the gradient
+method leaves it where it is, the zeroth-order baselines move it.
+
+Search space (`Space`): θ = ln p on the free entries of the flat parameter
+vector, in a box (`BOUNDS`, a factor of 10 either way of the paper's values
+unless listed), so positivity and bounds hold by construction (the box by
+projection). For the reduced-order model the z entries are fixed: its CoM
+height is constant, so they change nothing.
+"""
+
+import functools
+import json
+import math
+import os
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.flatten_util import ravel_pytree
+
+from dcmjax import controller, dcm, polygon, rollout, tracking
+from envs import lip
+from envs import push as push_lib
+
+MODELS = ("lip", "humanoid")
+TUNED = ("gains", "dob", "Q", "R", "C", "trigger_margin")  # the ControllerParams fields
+
+
+class Gains(NamedTuple):
+  """The tuned parameters, named as the `ControllerParams` fields, natural units."""
+  gains: tracking.PIGains   # k_xi (3,) 1/s, k_int (3,) 1/s², integral_limit (3,) m·s
+  dob: tracking.DOBParams   # cutoff () Hz, deadband (3,) N, k_d (3,); smoothing None (the
+                            #   loss sets its own)
+  Q: jax.Array              # (2,) Eq. 12 weights
+  R: jax.Array              # (2,)
+  C: jax.Array              # (2,)
+  trigger_margin: jax.Array  # () m
+
+
+def paper_gains(dtype=jnp.float32) -> Gains:
+  """The paper's gains, weights and trigger (`controller.default_params`)."""
+  return from_controller(controller.default_params(dtype))
+
+
+def from_controller(params: controller.ControllerParams) -> Gains:
+  return Gains(params.gains, params.dob._replace(smoothing=None),
+               *[getattr(params, name) for name in TUNED[2:]])
+
+
+def to_controller(params: controller.ControllerParams, gains: Gains,
+                  smoothing=None) -> controller.ControllerParams:
+  """`params` with the tuned fields of `gains`; the deadband smoothed by `smoothing` (N)."""
+  dob = gains.dob._replace(smoothing=smoothing)
+  return params._replace(gains=gains.gains, dob=dob,
+                         **{name: getattr(gains, name) for name in TUNED[2:]})
+
+
+# --- the scenarios ----------------------------------------------------------------
+
+class PushDistribution(NamedTuple):
+  """One push per scenario: uniform magnitude, direction, onset and duration (ours)."""
+  magnitude: tuple = (40.0, 300.0)  # N
+  direction: tuple = (0.0, 360.0)   # deg, world frame (0 forward, 90 left)
+  onset: tuple = (0.05, 0.4)        # s
+  duration: tuple = (0.1, 0.3)      # s
+
+
+def sample_pushes(n: int, seed: int, stream: int = 0,
+                  distribution: PushDistribution = PushDistribution()) -> np.ndarray:
+  """(n, 4) pushes (magnitude N, direction deg, onset s, duration s), seeded.
+
+  `stream` separates independent sets of one seed (0: training, 1: held out).
+  """
+  rng = np.random.default_rng([int(seed), int(stream)])
+  return np.stack([rng.uniform(*getattr(distribution, f), size=n)
+                   for f in PushDistribution._fields], axis=1)
+
+
+def scenarios_from_pushes(pushes, dtype=jnp.float32) -> lip.Scenario:
+  """A batch of quiet-stance scenarios, one push (magnitude N, direction deg, onset s,
+  duration s) each; ValueError for an empty or malformed set."""
+  pushes = np.asarray(pushes, float)
+  if pushes.size == 0:
+    raise ValueError("scenarios: the scenario set is empty")
+  if pushes.ndim != 2 or pushes.shape[1] != 4:
+    raise ValueError(f"scenarios: expected (n, 4) pushes (magnitude N, direction deg, onset s, "
+                     f"duration s), got shape {pushes.shape}")
+  if pushes.shape[0] == 0:
+    raise ValueError("scenarios: the scenario set is empty")
+  one = [lip.quiet_stance(push_lib.push(m, np.radians(d), o, t), dtype=dtype)
+         for m, d, o, t in pushes]
+  return jax.tree.map(lambda *x: jnp.stack(x), *one)
+
+
+# --- the loss ---------------------------------------------------------------------
+
+class Terms(NamedTuple):
+  """The loss terms of each scenario (module docstring), SI units."""
+  dcm: jax.Array   # m²
+  vrp: jax.Array   # 1
+  cop: jax.Array   # m²
+  step: jax.Array  # m²
+  fall: jax.Array  # m
+
+
+class Weights(NamedTuple):
+  """Each term's weight (module docstring), per its unit."""
+  dcm: float = 1e4
+  vrp: float = 10.0
+  cop: float = 1e4
+  step: float = 10.0
+  fall: float = 100.0
+
+
+class LossConfig(NamedTuple):
+  fall_bound: float = 0.3    # m, b: the DCM's distance outside the support polygon that a
+                             #   recovering step stays within
+  fall_width: float = 0.02   # m, s: the softplus's width
+
+
+class Problem(NamedTuple):
+  """A loss: plant, untuned controller fields, scenarios and the loss's settings."""
+  env: lip.LipEnv
+  base: controller.ControllerParams
+  scenarios: lip.Scenario   # leading axis B
+  keys: jax.Array           # (B,) noise keys
+  steps: int                # control steps of the horizon
+  max_steps: int
+  weights: Weights
+  config: LossConfig
+  smoothing: float          # N, the deadband's smoothing inside the loss
+  remat: bool               # jax.checkpoint each control step (reverse-mode memory)
+
+  @property
+  def size(self) -> int:
+    return int(self.keys.shape[0])
+
+
+def _rows(mask, new, old):
+  """Per row of a leading batch axis: `new` where mask, else `old`."""
+  return jax.tree.map(lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+                      new, old)
+
+
+def _excursion(xi, support):
+  """The DCM's distance outside the support polygon, m (0 inside), with finite gradients."""
+  offset = xi - polygon.project(xi, support)
+  d2 = jnp.sum(offset**2)
+  return jnp.where(d2 > 0, jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), 0.0)
+
+
+def _step_lengths(feet, step_foot, step_pos):
+  """Σ_k |p_k − p_k⁻|², m²: each logged footstep against where its foot stood."""
+  total = jnp.zeros((), step_pos.dtype)
+  for k in range(step_foot.shape[0]):
+    foot, valid = step_foot[k], step_foot[k] >= 0
+    before = jnp.where(foot == 1, feet[1], feet[0])
+    total = total + jnp.where(valid, jnp.sum((step_pos[k] - before) ** 2), 0.0)
+    feet = jnp.where(((jnp.arange(2) == foot) & valid)[:, None], step_pos[k], feet)
+  return total
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "remat"))
+def _simulate(env, params, scenarios, keys, config, steps, max_steps, remat):
+  """(Terms, rollout.Outcome), each with leading axis B (module docstring)."""
+  robot = env.robot
+  dtype = robot.mass.dtype
+  over = lambda fn: jax.vmap(fn, (None, None, 0, 0))
+  env_state = jax.vmap(env.reset)(keys, scenarios)
+  ctrl = jax.vmap(controller.init, (None, None, 0, 0, 0, None))(
+      robot, params, env_state.obs, scenarios.step_now, scenarios.stance, max_steps)
+  mon = jax.tree.map(lambda x: jnp.broadcast_to(x, keys.shape), rollout._monitor_init(dtype))
+  zero = jnp.zeros(keys.shape, dtype)
+  weight = 1.0 / (robot.mass * dcm.GRAVITY)
+
+  def body(carry, _):
+    env_state, ctrl, mon, acc = carry
+    obs = env_state.obs
+    # A fallen rollout is frozen: it asks for no more steps (as in rollout.rollout).
+    request = over(controller.needs_step)(robot, params, ctrl, obs) & ~mon.fell
+    started = jax.lax.cond(
+        jnp.any(request),
+        lambda c: _rows(request, over(controller.begin_step)(robot, params, c, obs), c),
+        lambda c: c, ctrl)
+    new_ctrl, command = over(controller.finish)(robot, params, started, obs)
+    new_env = jax.vmap(env.step)(env_state, command)
+    new_ctrl = jax.vmap(rollout._feedback)(new_ctrl, new_env)
+    # The monitor only decides (fell, reason); the freeze is applied here on the
+    # differentiable state, as rollout._check applies it.
+    _, mon = jax.vmap(rollout._check, (None, None, 0, 0, 0, 0, 0))(
+        robot, rollout.Limits(), *jax.lax.stop_gradient((ctrl, env_state, mon, new_ctrl,
+                                                          new_env)))
+    new_env = new_env._replace(obs=_rows(mon.fell, env_state.obs, new_env.obs))
+    xi = jax.vmap(dcm.dcm)(obs.com, obs.com_vel, jax.vmap(controller.observed_omega)(obs)[0])
+    d = jax.vmap(_excursion)(xi[:, :2], env_state.info["support"])
+    s = config.fall_width
+    acc = Terms(
+        dcm=acc.dcm + jnp.sum((new_ctrl.xi_ref[:, :2] - xi[:, :2]) ** 2, axis=-1),
+        vrp=acc.vrp + jnp.sum((new_ctrl.tracker.commanded[:, :2] * weight) ** 2, axis=-1),
+        cop=acc.cop + jnp.sum((new_env.metrics["cmp"] - new_env.metrics["cop"]) ** 2, axis=-1),
+        step=acc.step,
+        fall=acc.fall + s * jax.nn.softplus((d - config.fall_bound) / s))
+    return (new_env, new_ctrl, mon, acc), None
+
+  if remat:
+    body = jax.checkpoint(body, prevent_cse=False)
+  init = (env_state, ctrl, mon, Terms(zero, zero, zero, zero, zero))
+  (env_state, ctrl, mon, acc), _ = jax.lax.scan(body, init, None, length=steps)
+  steps_taken = jax.vmap(_step_lengths)(scenarios.feet.astype(dtype), ctrl.step_foot,
+                                        ctrl.step_pos)
+  terms = Terms(acc.dcm / steps, acc.vrp / steps, acc.cop / steps, steps_taken,
+                acc.fall / steps)
+  return terms, jax.vmap(rollout._outcome)(ctrl, mon)
+
+
+def simulate(problem: Problem, params: controller.ControllerParams):
+  """(Terms, rollout.Outcome) of whole `ControllerParams` (no smoothing added)."""
+  params = rollout._cast(params, problem.env.params.mass.dtype)
+  return _simulate(problem.env, params, problem.scenarios, problem.keys, problem.config,
+                   steps=problem.steps, max_steps=problem.max_steps, remat=problem.remat)
+
+
+def evaluate(problem: Problem, gains):
+  """(Terms, rollout.Outcome) of the tuned parameters `gains` (a `Gains` or the dict of
+  gains.json), the deadband smoothed as in the loss."""
+  gains = as_gains(gains, problem.base)
+  return simulate(problem, to_controller(problem.base, gains, problem.smoothing))
+
+
+def total(weights: Weights, terms: Terms):
+  """Σ_i w_i mean(J_i): the loss from per-scenario terms."""
+  return sum(w * jnp.mean(t) for w, t in zip(weights, terms))
+
+
+def objective(problem: Problem, gains) -> jax.Array:
+  """The loss (module docstring) of `gains` on the problem's scenarios; a scalar."""
+  return total(problem.weights, evaluate(problem, gains)[0])
+
+
+def make_problem(model: str = "lip", scenarios=None, *, n: int = 24, seed: int = 0,
+                 stream: int = 0, distribution: PushDistribution = PushDistribution(),
+                 horizon: float = 2.5, dtype=jnp.float32, ldot_noise: float = 0.0,
+                 max_steps: int = 2, weights: Weights = Weights(),
+                 config: LossConfig = LossConfig(), smoothing: float = 1.0,
+                 remat: bool = True) -> Problem:
+  """A `Problem`: `scenarios` ((n, 4) pushes, or an `envs.lip.Scenario` batch), else n
+  drawn from `distribution` with `seed` and `stream` (0 training, 1 held out)."""
+  if model == "humanoid":
+    raise NotImplementedError(
+        "tune: the humanoid is not tunable yet (issue 5, second part); use model 'lip'")
+  if model not in MODELS:
+    raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
+  if scenarios is None:
+    if n < 1:
+      raise ValueError(f"n: the scenario set is empty (n = {n})")
+    scenarios = sample_pushes(n, seed, stream, distribution)
+  if not isinstance(scenarios, lip.Scenario):
+    scenarios = scenarios_from_pushes(scenarios, dtype)
+  batch = int(np.shape(scenarios.feet)[0]) if np.ndim(scenarios.feet) == 3 else 0
+  if batch == 0:
+    raise ValueError("scenarios: the scenario set is empty")
+  if not horizon > 0:
+    raise ValueError(f"horizon: must be > 0 s, got {horizon}")
+  if not smoothing > 0:
+    raise ValueError(f"smoothing: must be > 0 N, got {smoothing}")
+  plant = lip.default_params(ldot_noise=ldot_noise, dtype=dtype)
+  steps = int(round(float(horizon) / float(plant.dt)))
+  keys = jax.vmap(jax.random.key)(jnp.arange(batch) + 1000 * int(seed) + 100 * int(stream))
+  scenarios = jax.tree.map(
+      lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating)
+      else jnp.asarray(x), scenarios)
+  return Problem(lip.LipEnv(plant), controller.default_params(dtype), scenarios, keys, steps,
+                 int(max_steps), Weights(*map(float, weights)), LossConfig(*map(float, config)),
+                 float(smoothing), bool(remat))
+
+
+def make_loss(model: str = "lip", **options):
+  """(loss, params0): `loss(params)` the scalar loss of a `Gains` pytree in natural units,
+  `params0` the paper's gains. Options: `make_problem`'s (defaults: 24 seeded training
+  pushes, 2.5 s, float32). `model="humanoid"` raises NotImplementedError."""
+  problem = make_problem(model, **options)
+  return functools.partial(objective, problem), from_controller(problem.base)
+
+
+# --- parameters by name -----------------------------------------------------------
+
+def _names(tree, prefix=""):
+  """The dotted names of a NamedTuple tree's fields."""
+  out = []
+  for field in tree._fields:
+    value = getattr(tree, field)
+    out += _names(value, f"{prefix}{field}.") if hasattr(value, "_fields") else [prefix + field]
+  return out
+
+
+def _assign(tree, values, where, prefix=""):
+  """`tree` (NamedTuple) with the leaves named in the dict `values`; ValueError naming an
+  unknown name, a non-numeric, misshapen or non-finite value."""
+  if not isinstance(values, dict):
+    raise ValueError(f"{where}: {prefix.rstrip('.') or 'the parameters'}: expected an object "
+                     f"of parameter names, got {type(values).__name__}")
+  changes = {}
+  dtype = jnp.result_type(jax.tree.leaves(tree)[0])  # for a field that is None (dob.smoothing)
+  for key, value in values.items():
+    if key not in tree._fields:
+      raise ValueError(f"{where}: unknown parameter {prefix + str(key)!r}; known: "
+                       f"{', '.join(tree._fields)}")
+    old = getattr(tree, key)
+    name = prefix + key
+    if hasattr(old, "_fields"):
+      changes[key] = _assign(old, value, where, name + ".")
+      continue
+    if value is None and old is None:
+      continue
+    if isinstance(value, bool) or isinstance(value, str) or value is None:
+      raise ValueError(f"{where}: {name}: expected numbers, got {value!r}")
+    try:
+      array = np.asarray(value, float)
+    except (TypeError, ValueError):
+      raise ValueError(f"{where}: {name}: expected numbers, got {value!r}") from None
+    if not np.all(np.isfinite(array)):
+      raise ValueError(f"{where}: {name}: contains NaN or inf")
+    shape = np.shape(old) if old is not None else array.shape
+    if array.shape != shape:
+      raise ValueError(f"{where}: {name}: expected shape {shape}, got {array.shape}")
+    if name == "dob.smoothing" and array.size and np.any(array <= 0):
+      raise ValueError(f"{where}: {name}: must be > 0 N")
+    changes[key] = jnp.asarray(array, dtype if old is None else old.dtype)
+  return tree._replace(**changes)
+
+
+def as_gains(gains, base: controller.ControllerParams | None = None) -> Gains:
+  """A `Gains` from a `Gains` or a dict by name (as gains.json); ValueError naming an
+  unknown name, a bad shape or, for concrete values, a non-finite one."""
+  base = controller.default_params() if base is None else base
+  if isinstance(gains, dict):
+    return _assign(from_controller(base), gains, "params")
+  if not isinstance(gains, Gains):
+    raise ValueError(f"params: expected a tune.Gains or a dict of parameter names, got "
+                     f"{type(gains).__name__}")
+  gains = gains._replace(dob=gains.dob._replace(smoothing=None))  # the loss sets its own
+  reference = from_controller(base)
+  if jax.tree.structure(gains) != jax.tree.structure(reference):
+    raise ValueError(f"params: expected the fields {', '.join(_names(reference))}")
+  for name, leaf, ref in zip(_names(reference), jax.tree.leaves(gains),
+                             jax.tree.leaves(reference)):
+    if np.shape(leaf) != np.shape(ref):
+      raise ValueError(f"params: {name}: expected shape {np.shape(ref)}, got {np.shape(leaf)}")
+    if not isinstance(leaf, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(leaf))):
+      raise ValueError(f"params: {name}: contains NaN or inf")
+  return gains
+
+
+def gains_dict(gains: Gains, smoothing=None) -> dict:
+  """The gains.json object: the tuned fields by name, natural units (and the deadband's
+  smoothing, N, that the tuning ran with)."""
+  def tree(t):
+    return {k: tree(v) if hasattr(v, "_fields") else np.asarray(v, float).tolist()
+            for k, v in t._asdict().items() if v is not None}
+  out = tree(gains)
+  if smoothing is not None:
+    out["dob"]["smoothing"] = float(smoothing)
+  return out
+
+
+def load_gains(path: str, params: controller.ControllerParams) -> controller.ControllerParams:
+  """`params` with the values of a gains.json (any `ControllerParams` fields by name, nested
+  as the NamedTuples); ValueError for an unreadable file, an unknown name, a value that is
+  non-numeric, misshapen or non-finite, or a result `controller.check_params` refuses."""
+  try:
+    with open(path) as f:
+      values = json.load(f)
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ValueError(f"gains file {path}: cannot read it ({e})") from None
+  where = f"gains file {path}"
+  if not isinstance(values, dict):
+    raise ValueError(f"{where}: expected a JSON object of parameter names")
+  params = _assign(params, values, where)
+  try:
+    controller.check_params(params)
+  except ValueError as e:
+    raise ValueError(f"{where}: {e}") from None
+  return params
+
+
+# --- the search space -------------------------------------------------------------
+
+# (lo, hi) where not a factor of 10 either way of the paper's value.
+BOUNDS = {"dob.k_d": (0.05, 1.5), "trigger_margin": (0.002, 0.1), "dob.cutoff": (0.5, 40.0),
+          "Q": (1e-5, 0.1), "R": (1e-3, 100.0), "C": (1e-3, 10.0)}
+
+
+class Space(NamedTuple):
+  """θ = ln p on the free entries of the flat parameter vector, within [lo, hi]."""
+  base: np.ndarray    # (P,) the flat parameters, natural units
+  free: np.ndarray    # (P,) bool
+  lo: np.ndarray      # (D,) θ bounds of the free entries
+  hi: np.ndarray
+  names: tuple        # (D,) their names, e.g. "gains.k_xi[0]"
+  unravel: object     # flat (P,) -> Gains
+
+  def theta0(self):
+    return np.log(self.base[self.free])
+
+  def params(self, theta) -> Gains:
+    """The `Gains` at θ (differentiable)."""
+    flat = jnp.asarray(self.base).at[np.flatnonzero(self.free)].set(jnp.exp(theta))
+    return self.unravel(flat)
+
+  def clip(self, theta):
+    return jnp.clip(theta, self.lo, self.hi)
+
+
+def search_space(params0: Gains, model: str = "lip") -> Space:
+  """The `Space` around `params0`; ValueError naming a non-finite or non-positive entry."""
+  flat, unravel = ravel_pytree(params0)
+  flat = np.asarray(flat, np.float64)
+  names, free, lo, hi = [], [], [], []
+  for name, leaf in zip(_names(params0), jax.tree.leaves(params0)):
+    size = int(np.size(leaf))
+    for i in range(size):
+      entry = f"{name}[{i}]" if np.ndim(leaf) else name
+      value = float(np.ravel(np.asarray(leaf, float))[i])
+      if not math.isfinite(value):
+        raise ValueError(f"params0: {entry}: the initial value is not finite ({value})")
+      # z (the third entry of the per-axis fields) is inert on the constant-height LIP.
+      inert = model == "lip" and size == 3 and i == 2
+      if inert:
+        free.append(False)
+        continue
+      if value <= 0:
+        raise ValueError(f"params0: {entry}: must be > 0 (tuned in log space), got {value}")
+      a, b = BOUNDS.get(name, (value / 10, value * 10))
+      if not a <= value <= b:
+        raise ValueError(f"params0: {entry}: {value} lies outside the search box [{a}, {b}]")
+      names.append(entry)
+      free.append(True)
+      lo.append(math.log(a))
+      hi.append(math.log(b))
+  return Space(flat, np.array(free), np.array(lo), np.array(hi), tuple(names), unravel)
+
+
+# --- optimisers -------------------------------------------------------------------
+
+class History(NamedTuple):
+  """One row per loss evaluation (each a batch of B rollouts)."""
+  rollouts: np.ndarray  # rollouts spent up to and including this evaluation
+  loss: np.ndarray      # the evaluated loss
+  best: np.ndarray      # the lowest loss so far
+  wall_s: np.ndarray    # s since the optimiser started (compile included)
+
+
+def _history(losses, walls, batch) -> History:
+  losses = np.asarray(losses, float)
+  return History(batch * np.arange(1, len(losses) + 1), losses, np.minimum.accumulate(losses),
+                 np.asarray(walls, float))
+
+
+class _Progress:
+  """A progress bar on stderr (or nothing)."""
+
+  def __init__(self, label, total, show):
+    self.label, self.total, self.show = label, total, show
+    self.start = time.perf_counter()
+
+  def __call__(self, done, best):
+    if not self.show:
+      return
+    width = 24
+    filled = int(width * done / max(self.total, 1))
+    elapsed = time.perf_counter() - self.start
+    eta = elapsed / max(done, 1) * (self.total - done)
+    sys.stderr.write(f"\r{self.label:>9} [{'#' * filled}{'-' * (width - filled)}] "
+                     f"{done}/{self.total}  best loss {best:.4g}  {elapsed:.0f} s, "
+                     f"ETA {eta:.0f} s ")
+    if done >= self.total:
+      sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def fit(problem: Problem, params0: Gains, steps: int = 40, learning_rate: float = 0.05,
+        space: Space | None = None, progress: bool = False):
+  """Adam on θ = ln p (`Space`), projected on the box; returns (best Gains, History).
+
+  Each step evaluates the loss and its gradient at the current θ: B rollouts,
+  each run forward and then backward (counted as B rollouts, not 2B; the
+  backward pass's cost shows in History.wall_s). Returned are the parameters
+  of the lowest loss seen.
+  """
+  if steps < 1:
+    raise ValueError(f"steps: must be ≥ 1, got {steps}")
+  as_gains(params0, problem.base)
+  space = search_space(params0) if space is None else space
+  dtype = problem.env.params.mass.dtype
+  value_and_grad = jax.jit(jax.value_and_grad(lambda th: objective(problem, space.params(th))))
+  opt = optax.adam(learning_rate)
+  theta = jnp.asarray(space.theta0(), dtype)
+  state = opt.init(theta)
+  losses, walls, best, best_theta = [], [], np.inf, theta
+  bar = _Progress("gradient", steps, progress)
+  for k in range(steps):
+    value, grad = value_and_grad(theta)
+    value = float(value)
+    losses.append(value)
+    walls.append(time.perf_counter() - bar.start)
+    if value < best:
+      best, best_theta = value, theta
+    bar(k + 1, best)
+    updates, state = opt.update(jnp.where(jnp.isfinite(grad), grad, 0.0), state, theta)
+    theta = space.clip(optax.apply_updates(theta, updates)).astype(dtype)
+  return space.params(best_theta), _history(losses, walls, problem.size)
+
+
+def random_search(f, lo, hi, theta0, evaluations: int, seed: int = 0, progress=False):
+  """Uniform samples of θ in the box [lo, hi], `theta0` first; (best θ, losses, walls)."""
+  rng = np.random.default_rng([int(seed), 7])
+  losses, walls, best, best_theta = [], [], np.inf, np.asarray(theta0, float)
+  bar = _Progress("random", evaluations, progress)
+  for k in range(evaluations):
+    theta = np.asarray(theta0, float) if k == 0 else rng.uniform(lo, hi)
+    value = float(f(theta))
+    losses.append(value)
+    walls.append(time.perf_counter() - bar.start)
+    if value < best:
+      best, best_theta = value, theta
+    bar(k + 1, best)
+  return best_theta, losses, walls
+
+
+def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0.15,
+           population: int | None = None, progress=False):
+  """(μ/μ_w, λ)-CMA-ES (Hansen, "The CMA evolution strategy: a tutorial", 2016) on the
+  box [lo, hi] scaled to [0, 1]^D, from `theta0`; (best θ, losses, walls).
+
+  Cumulative step-size adaptation, rank-one and rank-μ covariance updates. A
+  candidate outside the box is evaluated at its projection, and ranked with a
+  quadratic penalty on its distance, which keeps the mean inside.
+  """
+  lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+  n, width = len(lo), hi - lo
+  lam = population or 4 + int(3 * math.log(n))
+  mu = lam // 2
+  w = math.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+  w /= w.sum()
+  mueff = 1.0 / np.sum(w**2)
+  cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
+  cs = (mueff + 2) / (n + mueff + 5)
+  c1 = 2 / ((n + 1.3) ** 2 + mueff)
+  cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
+  damps = 1 + 2 * max(0.0, math.sqrt((mueff - 1) / (n + 1)) - 1) + cs
+  chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2))
+  rng = np.random.default_rng([int(seed), 11])
+  mean = (np.asarray(theta0, float) - lo) / width
+  sigma, cov = sigma0, np.eye(n)
+  pc, ps = np.zeros(n), np.zeros(n)
+  basis, scale = np.eye(n), np.ones(n)
+  losses, walls, best, best_theta = [], [], np.inf, np.asarray(theta0, float)
+  bar = _Progress("CMA-ES", evaluations // lam * lam, progress)
+  generation = 0
+  while len(losses) + lam <= evaluations:
+    y = rng.standard_normal((lam, n)) @ (basis * scale).T
+    x = mean + sigma * y
+    fitness = []
+    for candidate in x:
+      inside = np.clip(candidate, 0.0, 1.0)
+      theta = lo + inside * width
+      value = float(f(theta))
+      losses.append(value)
+      walls.append(time.perf_counter() - bar.start)
+      if value < best:
+        best, best_theta = value, theta
+      fitness.append(value + 1e3 * float(np.sum((candidate - inside) ** 2)))
+      bar(len(losses), best)
+    order = np.argsort(fitness)[:mu]
+    y_w = w @ y[order]
+    mean = mean + sigma * y_w
+    inv_sqrt = (basis / scale) @ basis.T
+    ps = (1 - cs) * ps + math.sqrt(cs * (2 - cs) * mueff) * inv_sqrt @ y_w
+    generation += 1
+    hsig = float(np.linalg.norm(ps) / math.sqrt(1 - (1 - cs) ** (2 * generation)) / chi_n
+                 < 1.4 + 2 / (n + 1))
+    pc = (1 - cc) * pc + hsig * math.sqrt(cc * (2 - cc) * mueff) * y_w
+    rank_mu = (y[order].T * w) @ y[order]
+    cov = ((1 - c1 - cmu) * cov + c1 * (np.outer(pc, pc) + (1 - hsig) * cc * (2 - cc) * cov)
+           + cmu * rank_mu)
+    sigma *= math.exp((cs / damps) * (np.linalg.norm(ps) / chi_n - 1))
+    cov = 0.5 * (cov + cov.T)
+    eigenvalues, basis = np.linalg.eigh(cov)
+    scale = np.sqrt(np.maximum(eigenvalues, 1e-20))
+  return best_theta, losses, walls
+
+
+def baseline(method: str, problem: Problem, space: Space, evaluations: int, seed: int = 0,
+             progress: bool = False):
+  """"cma-es" or "random" on `problem`'s loss over `space`; (best Gains, History).
+  Each evaluation is B forward rollouts."""
+  dtype = problem.env.params.mass.dtype
+  f = lambda theta: objective(problem, space.params(jnp.asarray(theta, dtype)))
+  run_method = {"cma-es": cma_es, "random": random_search}[method]
+  theta, losses, walls = run_method(f, space.lo, space.hi, space.theta0(), evaluations, seed,
+                                    progress=progress)
+  return space.params(jnp.asarray(theta, dtype)), _history(losses, walls, problem.size)
+
+
+# --- the result -------------------------------------------------------------------
+
+CAPTURE_DIRECTIONS = 8                       # over 360°
+CAPTURE_MAGNITUDES = (60.0, 120.0, 180.0, 240.0, 300.0, 360.0)  # N, 0.25 s from 0.1 s
+
+
+def metrics(problem: Problem, params: controller.ControllerParams) -> dict:
+  """RMS DCM error (m, over the scenarios and the horizon), falls and recoveries."""
+  terms, out = simulate(problem, params)
+  fell = np.isfinite(np.asarray(out.fall_time))
+  return {"rms_dcm_error_m": float(np.sqrt(np.mean(np.asarray(terms.dcm)))),
+          "falls": int(fell.sum()), "recovered": int(np.asarray(out.recovered).sum()),
+          "scenarios": problem.size,
+          "loss": float(total(problem.weights, terms))}
+
+
+def capture_fraction(problem: Problem, params: controller.ControllerParams) -> dict:
+  """The capture map's area as the share of a direction × magnitude push grid survived (no
+  fall within the horizon) and recovered, run in batches of the problem's size (one
+  compiled program)."""
+  directions = np.arange(CAPTURE_DIRECTIONS) * 360.0 / CAPTURE_DIRECTIONS
+  grid = np.array([(m, d, 0.1, 0.25) for m in CAPTURE_MAGNITUDES for d in directions])
+  size = problem.size
+  count = len(grid)
+  padded = np.concatenate([grid, np.tile(grid[:1], (-count % size, 1))])
+  survived, recovered = [], []
+  dtype = problem.env.params.mass.dtype
+  for i in range(0, len(padded), size):
+    chunk = problem._replace(scenarios=scenarios_from_pushes(padded[i:i + size], dtype))
+    _, out = simulate(chunk, params)
+    survived.append(~np.isfinite(np.asarray(out.fall_time)))
+    recovered.append(np.asarray(out.recovered))
+  survived, recovered = np.concatenate(survived)[:count], np.concatenate(recovered)[:count]
+  return {"survived": float(survived.mean()), "recovered": float(recovered.mean()),
+          "grid": {"directions_deg": directions.tolist(),
+                   "magnitudes_N": list(CAPTURE_MAGNITUDES), "onset_s": 0.1,
+                   "duration_s": 0.25}}
+
+
+def _terms_dict(problem, gains):
+  terms, _ = evaluate(problem, gains)
+  return {name: float(jnp.mean(t)) for name, t in zip(Terms._fields, terms)}
+
+
+def _plot_curves(curves, path, title, heldout=None, target=None):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
+  colors = {"gradient (Adam)": "tab:blue", "CMA-ES": "tab:orange", "random search": "tab:green"}
+  for name, hist in curves.items():
+    color = colors.get(name)
+    ax.plot(hist.rollouts, hist.loss, ".", color=color, alpha=0.3, ms=3)
+    ax.plot(hist.rollouts, hist.best, "-", color=color, label=f"{name}: best so far")
+  if heldout is not None:
+    ax.plot(heldout[0], heldout[1], "s", color="k", mfc="none",
+            label="held-out loss (paper gains, tuned)")
+  if target is not None:
+    ax.axhline(target, color="tab:orange", ls=":", lw=1, label="CMA-ES final")
+  ax.set_xlabel("rollouts")
+  ax.set_ylabel("loss")
+  ax.set_yscale("log")
+  ax.set_title(title)
+  ax.legend(fontsize=8)
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def _first_reaching(hist: History, target: float):
+  """The rollouts at which `hist` first reaches `target` (None: never)."""
+  hit = np.nonzero(hist.best <= target)[0]
+  return int(hist.rollouts[hit[0]]) if hit.size else None
+
+
+def run(model: str = "lip", out_dir: str = "tune", steps: int = 40, seed: int = 0,
+        baselines: bool = False, evaluations: int | None = None, n: int = 24,
+        horizon: float = 2.5, learning_rate: float = 0.05, progress: bool = True) -> dict:
+  """Tunes the gains on n seeded training pushes and writes, in `out_dir`:
+
+  gains.json   the tuned `Gains` by name, natural units (`load_gains` reads it);
+  loss.png     training loss against rollouts, held-out loss before and after;
+  compare.png  with `baselines`: the gradient method, CMA-ES and random search,
+               each with `evaluations` loss evaluations (default: `steps`);
+  result.json  train/held-out losses before and after, rollouts, wall time, the
+               loss terms, and on held-out pushes the paper's gains (hard deadband)
+               against the tuned ones: RMS DCM error, falls, the capture map's area.
+  Returns the result.json dict.
+  """
+  start = time.perf_counter()
+  if model == "humanoid":
+    make_problem(model)  # NotImplementedError, with the message
+  if steps < 1:
+    raise ValueError(f"steps: must be ≥ 1, got {steps}")
+  train = make_problem(model, n=n, seed=seed, stream=0, horizon=horizon)
+  heldout = make_problem(model, n=n, seed=seed, stream=1, horizon=horizon)
+  params0 = from_controller(train.base)
+  space = search_space(params0, model)
+  tuned, hist = fit(train, params0, steps, learning_rate, space, progress)
+  fit_s = time.perf_counter() - start
+  os.makedirs(out_dir, exist_ok=True)
+  gains = gains_dict(tuned, train.smoothing)
+  with open(os.path.join(out_dir, "gains.json"), "w") as f:
+    json.dump(gains, f, indent=1)
+  tuned_params = load_gains(os.path.join(out_dir, "gains.json"), train.base)
+  result = {
+      "model": model, "seed": seed, "steps": steps, "learning_rate": learning_rate,
+      "train_initial": float(hist.loss[0]), "train_final": float(hist.best[-1]),
+      "heldout_initial": float(objective(heldout, params0)),
+      "heldout_final": float(objective(heldout, tuned)),
+      "rollouts": int(hist.rollouts[-1]),
+      "rollout_counting": "a gradient step is one batch of B rollouts, each run forward and "
+                          "backward; the backward pass is not counted as extra rollouts",
+      "scenarios": {"train": n, "heldout": n, "horizon_s": horizon,
+                    "distribution": PushDistribution()._asdict(),
+                    "train_stream": 0, "heldout_stream": 1},
+      "weights": train.weights._asdict(), "loss_config": train.config._asdict(),
+      "deadband_smoothing_N": train.smoothing,
+      "terms": {"train_initial": _terms_dict(train, params0),
+                "train_final": _terms_dict(train, tuned),
+                "heldout_initial": _terms_dict(heldout, params0),
+                "heldout_final": _terms_dict(heldout, tuned)},
+      "heldout": {"paper": metrics(heldout, train.base), "tuned": metrics(heldout, tuned_params)},
+      "capture": {"paper": capture_fraction(heldout, train.base),
+                  "tuned": capture_fraction(heldout, tuned_params)},
+      "search_space": {"free": list(space.names)},
+  }
+  curves = {"gradient (Adam)": hist}
+  _plot_curves(curves, os.path.join(out_dir, "loss.png"), f"{model}: training loss",
+               heldout=([0, hist.rollouts[-1]], [result["heldout_initial"],
+                                                 result["heldout_final"]]))
+  if baselines:
+    evaluations = steps if evaluations is None else int(evaluations)
+    compare = {"evaluations": evaluations, "budget_rollouts": evaluations * train.size}
+    for method, label in (("cma-es", "CMA-ES"), ("random", "random search")):
+      t = time.perf_counter()
+      best, h = baseline(method, train, space, evaluations, seed, progress)
+      curves[label] = h
+      compare[method] = {"final": float(h.best[-1]), "rollouts": int(h.rollouts[-1]),
+                         "wall_s": time.perf_counter() - t,
+                         "gains": gains_dict(best)}
+    target = compare["cma-es"]["final"]
+    reached = _first_reaching(hist, target)
+    compare["gradient"] = {"final": float(hist.best[-1]), "rollouts": int(hist.rollouts[-1]),
+                           "wall_s": float(hist.wall_s[-1]),
+                           "rollouts_to_cma_es_final": reached,
+                           "ratio_to_cma_es_rollouts": None if reached is None else
+                           reached / compare["cma-es"]["rollouts"]}
+    result["baselines"] = compare
+    _plot_curves(curves, os.path.join(out_dir, "compare.png"),
+                 f"{model}: gradient vs zeroth-order, same rollout budget", target=target)
+  result["timing"] = {"fit_s": fit_s, "gradient_step_s": float(np.diff(hist.wall_s).mean())
+                      if len(hist.wall_s) > 1 else None,
+                      "first_step_s (compile included)": float(hist.wall_s[0])}
+  result["wall_s"] = time.perf_counter() - start
+  with open(os.path.join(out_dir, "result.json"), "w") as f:
+    json.dump(result, f, indent=1, allow_nan=False)
+  return result
+
+
+def _handler(args):
+  if args.model == "humanoid":
+    raise ValueError("--model humanoid: not tunable yet (issue 5, second part); use lip")
+  result = run(args.model, args.out, args.steps, args.seed, baselines=args.baselines,
+               evaluations=args.evaluations, progress=not args.quiet)
+  paper, tuned = result["heldout"]["paper"], result["heldout"]["tuned"]
+  print(f"tune {result['model']}: training loss {result['train_initial']:.4g} -> "
+        f"{result['train_final']:.4g}, held out {result['heldout_initial']:.4g} -> "
+        f"{result['heldout_final']:.4g} ({result['rollouts']} rollouts, "
+        f"{result['wall_s']:.1f} s); held-out RMS DCM error {100 * paper['rms_dcm_error_m']:.2f} "
+        f"-> {100 * tuned['rms_dcm_error_m']:.2f} cm, falls {paper['falls']} -> "
+        f"{tuned['falls']} of {paper['scenarios']}; wrote {args.out}/gains.json, result.json, "
+        f"loss.png" + (", compare.png" if args.baselines else ""))
+
+
+def add_parser(subparsers):
+  """Registers the `tune` subcommand on an argparse subparsers object; returns its parser."""
+  p = subparsers.add_parser(
+      "tune", help="tune the gains by gradient descent through batched rollouts",
+      description="Tunes the PI gains, the DOB (gain, cutoff, smoothed deadband), the step "
+      "QP's weights Q, R, C and the trigger margin by gradient descent (Adam in log space) "
+      "on a differentiable push-recovery loss over seeded pushes; writes DIR/gains.json "
+      "(read by --gains), DIR/result.json (training and held-out losses, held-out RMS DCM "
+      "error and falls against the paper's gains) and loss curves.")
+  p.add_argument("--model", default="lip", metavar="{lip,humanoid}",
+                 help="plant: lip, the reduced-order model (default); humanoid: not yet")
+  p.add_argument("--out", default="tune", help="output folder (default ./tune)")
+  p.add_argument("--steps", type=int, default=40, help="gradient steps (default 40)")
+  p.add_argument("--seed", type=int, default=0, help="seed of the training and held-out "
+                 "pushes (default 0)")
+  p.add_argument("--baselines", action="store_true", help="also run CMA-ES and random search "
+                 "on the same rollout budget and plot DIR/compare.png")
+  p.add_argument("--evaluations", type=int, help="loss evaluations of each baseline (default: "
+                 "--steps)")
+  p.add_argument("--quiet", action="store_true", help="no progress bar")
+  p.set_defaults(func=_handler)
+  return p

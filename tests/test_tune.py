@@ -1,0 +1,245 @@
+"""Gain tuning (issue 5): the loss's gradients against central differences, no NaN through
+falls, the loop against `rollout.rollout`, the optimisers, `run`'s files and bad input."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from dcmjax import controller, rollout, tracking, tune
+
+F64 = jnp.float64
+# Pushes (magnitude N, direction deg, onset s, duration s) over a 2 s horizon:
+# held without a step, one reactive step, a hard push that falls.
+PUSHES = [(60.0, 30.0, 0.1, 0.2), (170.0, 10.0, 0.1, 0.25), (600.0, 200.0, 0.1, 0.3)]
+HELD, STEPS, FALLS = range(3)
+
+
+@pytest.fixture(scope="module")
+def problem64():
+  return tune.make_problem("lip", PUSHES, horizon=2.0, dtype=F64)
+
+
+def _events(outcome):
+  """The discrete events of each rollout: steps, their feet and times, the fall."""
+  return {name: np.asarray(getattr(outcome, name)) for name in
+          ("steps", "step_foot", "step_time", "fall_time", "reason")}
+
+
+def test_smoothed_deadband_is_odd_smooth_and_tends_to_the_hard_one():
+  x = jnp.linspace(-30.0, 30.0, 601, dtype=F64)
+  hard = tracking.DOBParams(jnp.asarray(5.0, F64), jnp.full(3, 4.0, F64), jnp.ones(3, F64))
+  est = lambda p, x: tracking.dob_estimate(p, tracking.DOBState(jnp.stack([x] * 3)))[0]
+  h = jax.vmap(lambda v: est(hard, v))(x)
+  np.testing.assert_allclose(h, np.sign(x) * np.maximum(np.abs(x) - 4.0, 0.0))  # default: hard
+  for s in (1.0, 0.1, 0.01):
+    soft = hard._replace(smoothing=jnp.asarray(s, F64))
+    y = jax.vmap(lambda v: est(soft, v))(x)
+    bound = s * (np.exp(-np.abs(np.abs(x) - 4.0) / s) + np.exp(-(np.abs(x) + 4.0) / s))
+    assert np.all(np.abs(y - h) <= bound + 1e-12)
+    np.testing.assert_allclose(y, -y[::-1], atol=1e-12)  # odd
+    slope = jax.vmap(jax.grad(lambda v: est(soft, v)))(x)
+    assert np.all(np.isfinite(slope)) and np.all((slope >= 0) & (slope <= 1))
+  # The deadband's derivative is smooth: −1 far above it, near 0 inside it.
+  soft = hard._replace(smoothing=jnp.asarray(1.0, F64))
+  d_db = jax.grad(lambda db: est(soft._replace(deadband=jnp.full(3, db)), jnp.asarray(20.0)))
+  np.testing.assert_allclose(d_db(4.0), -1.0, atol=1e-6)
+
+
+def test_the_loop_matches_rollout(problem64):
+  """The loss's loop (all QPs under one lax.cond) gives rollout.rollout's outcome."""
+  terms, out = tune.simulate(problem64, problem64.base)
+  ref, _ = rollout.rollout(problem64.env.params, problem64.base, problem64.scenarios, 2.0,
+                           keys=problem64.keys)
+  for name, a, b in zip(out._fields, out, ref):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9, err_msg=name)
+  events = _events(out)
+  assert events["steps"][HELD] == 0 and events["steps"][STEPS] >= 1
+  assert not np.isfinite(events["fall_time"][STEPS])
+  assert np.isfinite(events["fall_time"][FALLS])  # the hard push falls
+  for name, t in zip(terms._fields, terms):
+    assert np.all(np.isfinite(np.asarray(t))), name
+  assert float(terms.step[HELD]) == 0.0 and float(terms.step[STEPS]) > 0.01
+  assert float(terms.fall[FALLS]) > 100 * float(terms.fall[STEPS])
+
+
+def test_gradient_matches_central_differences(problem64):
+  """Every entry of the tuned pytree, float64, relative error ≤ 1e-4.
+
+  The loss is piecewise smooth: the trigger's control step, the QP's stance foot
+  and the fall's control step are piecewise constant in the gains, and a
+  difference across a jump would measure the jump. A relative step of 1e-7
+  moves a trigger time by ~1e-7 s, far below the 5 ms control step, so no event
+  flips (checked below, events at p ± h equal those at p); in float64 the
+  rounding error of the difference is ~1e-16·L/h ≈ 1e-9·L. Zero derivatives (the
+  trigger margin: only a comparison; the z entries: the CoM height is constant)
+  are zero in both.
+  """
+  params0 = tune.from_controller(problem64.base)
+  flat, unravel = ravel_pytree(params0)
+  names = [f"{n}[{i}]" for n, leaf in zip(tune._names(params0), jax.tree.leaves(params0))
+           for i in range(max(1, np.size(leaf)))]
+  value, grad = jax.value_and_grad(lambda x: tune.objective(problem64, unravel(x)))(flat)
+  grad = np.asarray(grad)
+  assert np.all(np.isfinite(grad)), dict(zip(names, grad))  # through the fall too
+  base = _events(tune.evaluate(problem64, params0)[1])
+  rel = 1e-7
+  fd = np.zeros_like(grad)
+  for i in range(flat.size):
+    h = rel * float(flat[i])
+    values = []
+    for sign in (1.0, -1.0):
+      terms, out = tune.evaluate(problem64, unravel(flat.at[i].add(sign * h)))
+      for key, ev in _events(out).items():
+        np.testing.assert_array_equal(ev, base[key], err_msg=f"{names[i]}: {key} flipped")
+      values.append(float(tune.total(problem64.weights, terms)))
+    fd[i] = (values[0] - values[1]) / (2 * h)
+  print("\n" + "\n".join(f"{n:24s} grad {g: .6e}  fd {f: .6e}" for n, g, f in
+                          zip(names, grad, fd)))
+  scale = np.abs(flat) * np.abs(grad)  # |∂L/∂ln p|: how much each entry matters
+  assert scale.max() > 1e-3 * float(value)
+  np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-12)
+  # Zero exactly where the loss cannot see the entry.
+  for n, g in zip(names, grad):
+    if n.startswith("trigger_margin") or n.endswith("[2]"):
+      assert g == 0.0, n
+
+
+def test_default_loss_is_a_pure_scalar_function_of_the_natural_gains():
+  loss, params0 = tune.make_loss("lip")
+  paper = controller.default_params()
+  assert isinstance(params0, tune.Gains)
+  np.testing.assert_array_equal(params0.gains.k_xi, paper.gains.k_xi)
+  np.testing.assert_array_equal(params0.R, paper.R)
+  value = loss(params0)
+  assert np.shape(value) == () and np.isfinite(float(value)) and float(value) > 0
+  assert float(loss(params0)) == float(value)  # pure: the same value again
+  # A dict by name works as well, and changes only what it names.
+  assert float(loss(tune.gains_dict(params0))) == float(value)
+  softer = params0._replace(gains=params0.gains._replace(k_xi=params0.gains.k_xi * 0.5))
+  assert float(loss(softer)) != float(value)
+
+
+def test_humanoid_is_not_implemented_yet():
+  with pytest.raises(NotImplementedError, match="humanoid"):
+    tune.make_loss("humanoid")
+  with pytest.raises(ValueError, match="model"):
+    tune.make_loss("thor")
+
+
+def test_cma_es_and_random_search_on_a_quadratic():
+  lo, hi = -np.ones(6), np.ones(6)
+  target = np.linspace(-0.5, 0.6, 6)
+  f = lambda x: float(np.sum((np.arange(1, 7) * (x - target)) ** 2))
+  theta, losses, _ = tune.cma_es(f, lo, hi, np.zeros(6), 600, seed=1)
+  assert len(losses) <= 600 and min(losses) < 1e-4
+  np.testing.assert_allclose(theta, target, atol=0.01)
+  theta, losses, _ = tune.random_search(f, lo, hi, np.zeros(6), 200, seed=1)
+  assert losses[0] == f(np.zeros(6)) and min(losses) < losses[0]
+
+
+def test_fit_lowers_the_loss_and_keeps_the_bounds():
+  problem = tune.make_problem("lip", PUSHES[:2], horizon=1.5)
+  params0 = tune.from_controller(problem.base)
+  space = tune.search_space(params0)
+  tuned, hist = tune.fit(problem, params0, steps=4, learning_rate=0.1, space=space)
+  assert hist.rollouts.tolist() == [2, 4, 6, 8]
+  assert hist.best[-1] < hist.loss[0]
+  theta = np.log(np.asarray(ravel_pytree(tuned)[0], float))[space.free]
+  assert np.all(theta >= space.lo - 1e-6) and np.all(theta <= space.hi + 1e-6)
+  # The z entries are not tuned on the reduced-order model.
+  np.testing.assert_array_equal(tuned.gains.k_xi[2], params0.gains.k_xi[2])
+
+
+def test_run_writes_gains_and_results(tmp_path):
+  out = str(tmp_path / "tune")
+  result = tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=2,
+                    progress=False)
+  for name in ("gains.json", "result.json", "loss.png", "compare.png"):
+    assert os.path.getsize(os.path.join(out, name)) > 0, name
+  with open(os.path.join(out, "result.json")) as f:
+    saved = json.load(f)
+  for key in ("train_initial", "train_final", "heldout_initial", "heldout_final", "rollouts",
+              "wall_s"):
+    assert np.isfinite(saved[key]), key
+  assert saved["rollouts"] == 6 and saved["train_final"] <= saved["train_initial"]
+  assert set(saved["heldout"]) == {"paper", "tuned"}
+  assert "rms_dcm_error_m" in saved["heldout"]["tuned"]
+  with open(os.path.join(out, "gains.json")) as f:
+    gains = json.load(f)
+  assert set(gains) == {"gains", "dob", "Q", "R", "C", "trigger_margin"}
+  assert len(gains["gains"]["k_xi"]) == 3 and gains["dob"]["smoothing"] == 1.0
+  params = tune.load_gains(os.path.join(out, "gains.json"), controller.default_params())
+  assert isinstance(params, controller.ControllerParams)
+  np.testing.assert_allclose(params.gains.k_xi, gains["gains"]["k_xi"], rtol=1e-6)
+  np.testing.assert_allclose(params.R, gains["R"], rtol=1e-6)
+  assert float(params.dob.smoothing) == 1.0
+
+
+def test_cli_registers_tune():
+  import argparse
+  parser = argparse.ArgumentParser()
+  tune.add_parser(parser.add_subparsers(dest="command"))
+  args = parser.parse_args(["tune", "--model", "lip", "--out", "x", "--steps", "3",
+                            "--seed", "2"])
+  assert (args.model, args.out, args.steps, args.seed) == ("lip", "x", 3, 2)
+
+
+def _write(tmp_path, text):
+  path = tmp_path / "gains.json"
+  path.write_text(text)
+  return str(path)
+
+
+def test_load_gains_bad_files(tmp_path):
+  params = controller.default_params()
+  with pytest.raises(ValueError, match="cannot read"):
+    tune.load_gains(str(tmp_path / "missing.json"), params)
+  with pytest.raises(ValueError, match="cannot read"):
+    tune.load_gains(_write(tmp_path, "{not json"), params)
+  with pytest.raises(ValueError, match="JSON object"):
+    tune.load_gains(_write(tmp_path, "[1, 2]"), params)
+  with pytest.raises(ValueError, match="unknown parameter 'k_p'"):
+    tune.load_gains(_write(tmp_path, '{"k_p": 1.0}'), params)
+  with pytest.raises(ValueError, match="unknown parameter 'gains.k_xy'"):
+    tune.load_gains(_write(tmp_path, '{"gains": {"k_xy": [1, 2, 3]}}'), params)
+  with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):
+    tune.load_gains(_write(tmp_path, '{"gains": {"k_xi": [1, NaN, 3]}}'), params)
+  with pytest.raises(ValueError, match="trigger_margin: contains NaN or inf"):
+    tune.load_gains(_write(tmp_path, '{"trigger_margin": Infinity}'), params)
+  with pytest.raises(ValueError, match=r"Q: expected shape \(2,\)"):
+    tune.load_gains(_write(tmp_path, '{"Q": [1, 2, 3]}'), params)
+  with pytest.raises(ValueError, match="R: expected numbers"):
+    tune.load_gains(_write(tmp_path, '{"R": "big"}'), params)
+  with pytest.raises(ValueError, match="C: must be ≥ 0"):
+    tune.load_gains(_write(tmp_path, '{"C": [-1, 0.1]}'), params)
+  # A partial file changes only what it names.
+  loaded = tune.load_gains(_write(tmp_path, '{"dob": {"cutoff": 8}}'), params)
+  assert float(loaded.dob.cutoff) == 8.0
+  np.testing.assert_array_equal(loaded.dob.deadband, params.dob.deadband)
+
+
+def test_bad_tuning_input():
+  with pytest.raises(ValueError, match="empty"):
+    tune.make_problem("lip", np.zeros((0, 4)))
+  with pytest.raises(ValueError, match="empty"):
+    tune.make_problem("lip", n=0)
+  problem = tune.make_problem("lip", PUSHES[:1], horizon=0.5)
+  loss, params0 = tune.make_loss("lip", scenarios=PUSHES[:1], horizon=0.5)
+  bad = params0._replace(gains=params0.gains._replace(k_xi=jnp.array([2.0, jnp.nan, 7.5])))
+  with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):
+    tune.fit(problem, bad, steps=1)
+  with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):
+    loss(bad)
+  with pytest.raises(ValueError, match=r"gains\.k_xi\[1\]: the initial value is not finite"):
+    tune.search_space(bad)
+  with pytest.raises(ValueError, match="unknown parameter 'k_p'"):
+    loss({"k_p": 1.0})
+  with pytest.raises(ValueError, match=r"Q: expected shape"):
+    loss(params0._replace(Q=jnp.ones(3)))
+  with pytest.raises(ValueError, match="steps"):
+    tune.fit(problem, params0, steps=0)
