@@ -21,7 +21,10 @@ left, together for 0.25 s. Both from quiet stance, pushed at 0.3 s, over a
 trigger, the step QPs replanned during the swing, the trajectory, the PI law
 with the DOB, and `dcmjax.wholebody`). They write `summary.json` (the
 contract above, with `steps` the steps taken: `foot`, `position` where it
-landed, `start_position` where it stood before, `time` of heel strike, s),
+landed, `start_position` where it stood before, `time` of heel strike, s;
+and `momentum_rate_error_rms`, N per axis: the measured momentum rate less
+the push and less the rate the whole-body controller's contact forces were
+to realise),
 and, from `dcmjax simulate`, `simulate.png` (Fig. 10/12 style: x and y
 against time, and a top view), `dob.png` and `simulate.json` (every series).
 Recovered: the rollout's outcome (`dcmjax.rollout.Outcome`: at rest inside
@@ -131,6 +134,10 @@ STEP_PUSHES = {"step-forward": ((140.0, 0.0, 0.3, 0.25),),
 STEP_HORIZON = 5.0
 
 
+def _rms(error, rows):
+  return np.sqrt(np.mean(error[rows] ** 2, axis=0)).tolist()
+
+
 def run_step(name: str, out_dir: str, video: str | None = None) -> dict:
   from dcmjax import simulate
 
@@ -152,6 +159,11 @@ def run_step(name: str, out_dir: str, video: str | None = None) -> dict:
       "peak_dcm_error": float(error[finite].max()) if finite.any() else None,
       "dob_peak_estimate": np.abs(series["disturbance"]).max(axis=0).tolist(),
       "applied_impulse": (series["push"].sum(axis=0) * float(t[1] - t[0])).tolist(),
+      # The whole-body controller's momentum-rate tracking: measured l̇ less the push
+      # and the rate its contact forces were to realise, RMS per axis (N), while
+      # standing on at least one foot.
+      "momentum_rate_error_rms": _rms(series["ldot"] - series["push"] - series["realised_rate"],
+                                      series["contact"].any(axis=1) & finite),
   }
   with open(os.path.join(out_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=2, allow_nan=False)

@@ -134,7 +134,9 @@ class Record(NamedTuple):
   push: jax.Array       # (3,) applied force, N
   feet: jax.Array       # (2, 2)
   contact: jax.Array    # (2,)
-  plant: dict           # what else the plant reports (the humanoid: "qpos")
+  ldot: jax.Array       # (3,) measured momentum rate, N
+  plant: dict           # what else the plant reports (the humanoid: "qpos",
+                        #   "realised_rate")
 
 
 def _record(plant, env_state, ctrl_state, command):
@@ -143,8 +145,9 @@ def _record(plant, env_state, ctrl_state, command):
                 dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0]),
                 ctrl_state.xi_ref, command.cmp, env_state.metrics["cop"],
                 env_state.metrics["cmp"], ctrl_state.tracker.dob.filtered,
-                env_state.metrics["push"], obs.feet, obs.contact,
-                {k: v for k, v in env_state.metrics.items() if k == "qpos"})
+                env_state.metrics["push"], obs.feet, obs.contact, obs.ldot,
+                {k: v for k, v in env_state.metrics.items()
+                 if k in ("qpos", "realised_rate")})
 
 
 def _feedback(ctrl_state, env_state):

@@ -9,8 +9,10 @@ and `dob.png` (the DOB estimate against the applied force).
 Time series (`simulate.json` "series"), one row per control step k, t_k its
 end: com, com_vel, xi (the DCM estimate ξ = x + ẋ/ω), feet and contact at
 t_k; xi_ref, vrp (commanded), cop, cmp (realised), push (applied) and
-disturbance (the DOB's low-passed l̇ − l̇_a, before the deadband) over
-[t_k − dt, t_k). Non-finite outcome values (fall_time, time_to_rest when
+disturbance (the DOB's low-passed l̇ − l̇_a, before the deadband) and ldot
+(the measured momentum rate, N) over [t_k − dt, t_k). The humanoid's also
+have qpos (its MuJoCo state at t_k) and realised_rate (the momentum rate its
+whole-body controller's contact forces were to give, N). Non-finite outcome values (fall_time, time_to_rest when
 there is none) are written as null.
 """
 

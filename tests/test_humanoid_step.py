@@ -42,6 +42,8 @@ def test_summaries_follow_the_contract(experiments):
       assert len(step["position"]) == 2 and len(step["start_position"]) == 2
       assert step["time"] > 0
     assert len(summary["dob_peak_estimate"]) == 3
+    print(name, "momentum-rate tracking error, RMS N:", summary["momentum_rate_error_rms"])
+    assert np.all(np.isfinite(summary["momentum_rate_error_rms"]))
     for figure in ("simulate.png", "dob.png"):
       assert (folder / figure).stat().st_size > 10_000, (name, figure)
   # 140 N for 0.25 s is 35 N·s (the control steps that overlap the push).
@@ -59,6 +61,9 @@ def test_forward_push_is_recovered_by_one_forward_step_of_the_left_foot(experime
   assert 0.3 < step["position"][0] < 0.65
   assert step["position"][1] > 0.076
   assert summary["dob_peak_estimate"][0] > 100.0  # the observer sees the 140 N push
+  # The contact forces realise the commanded momentum rate to within a tenth of the
+  # weight (580 N) in x-y, RMS over the run (measured: 23 and 14 N).
+  assert max(summary["momentum_rate_error_rms"][:2]) < 58.0
 
 
 def test_diagonal_push_starts_with_a_forward_inward_step_of_the_right_foot(experiments):
