@@ -28,6 +28,15 @@ run from the memory available, then kept in the manifest); each chunk is
 written atomically to `out + ".chunks/"`. A rerun with the same config skips
 the chunks already there, so an interrupted sweep resumes and gives exactly
 the result of an uninterrupted one.
+
+Devices and hosts: each chunk's scenarios are split over every local device
+(`shard`: a `NamedSharding` over a 1-D mesh, the control code unchanged);
+the result is bit for bit the single-device one (tests/test_sharding.py).
+Launched on several hosts with `dcmjax capture --distributed` (which calls
+`jax.distributed.initialize()`: on SLURM or another cluster JAX detects the
+processes, else set JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and
+JAX_PROCESS_ID), host k runs chunks k, k + n, … into the shared output
+folder, and each host assembles the map once every chunk is there.
 """
 
 import dataclasses
@@ -302,6 +311,28 @@ def config_json(config: CaptureConfig) -> str:
   return json.dumps(dataclasses.asdict(config), sort_keys=True)
 
 
+def shard(tree, devices=None):
+  """`tree`'s leaves split over `devices` (default: every local device) along their
+  leading (scenario) axis, by a `NamedSharding` over a 1-D mesh; on one device, as they
+  are. The scenarios do not interact, so the result is the single-device one."""
+  devices = jax.local_devices() if devices is None else devices
+  if len(devices) == 1:
+    return tree
+  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
+  spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenario"))
+  return jax.device_put(tree, spec)
+
+
+def _wait_for_chunks(chunk_dir, n_chunks, timeout=24 * 3600.0):
+  """Several hosts (`jax.distributed`): each writes its own chunks; wait for the others'."""
+  paths = [os.path.join(chunk_dir, f"chunk_{c:05d}.npz") for c in range(n_chunks)]
+  start = time.perf_counter()
+  while not all(os.path.exists(p) for p in paths):
+    if time.perf_counter() - start > timeout:
+      raise RuntimeError(f"{chunk_dir}: other hosts' chunks did not appear in {timeout:.0f} s")
+    time.sleep(1.0)
+
+
 def _atomic_save(path, **arrays):
   tmp = f"{path}.{os.getpid()}.tmp.npz"
   np.savez(tmp, **arrays)
@@ -383,12 +414,15 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   plant, params = build(config, humanoid)
   steps = int(round(config.horizon / config.dt))
   done, t0, ran = 0, time.perf_counter(), 0
+  devices = jax.local_devices()
+  padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
+  host, hosts = jax.process_index(), jax.process_count()
   for c in range(n_chunks):
     path = os.path.join(chunk_dir, f"chunk_{c:05d}.npz")
-    if not os.path.exists(path):
+    if not os.path.exists(path) and c % hosts == host:
       lo, hi = c * size, min((c + 1) * size, total)
-      rows = np.minimum(np.arange(lo, lo + size), total - 1)  # pad the last chunk
-      scen = _scenarios(config, {k: v[rows] for k, v in flat.items()})
+      rows = np.minimum(np.arange(lo, lo + padded), total - 1)  # pad the last chunk
+      scen = shard(_scenarios(config, {k: v[rows] for k, v in flat.items()}), devices)
       outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
                                    max_steps=config.max_steps, replan=replans(config))
       arrays = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
@@ -402,6 +436,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
       _progress(done, n_chunks, rate, eta)
   if progress:
     sys.stderr.write("\n")
+  if hosts > 1:
+    _wait_for_chunks(chunk_dir, n_chunks)
   parts = [dict(np.load(os.path.join(chunk_dir, f"chunk_{c:05d}.npz"))) for c in range(n_chunks)]
   result = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   result = {k: v.reshape(shape + v.shape[1:]) for k, v in result.items()}

@@ -58,6 +58,9 @@ def _capture(args):
                "onset": args.onset, "horizon": args.horizon, "dt": args.dt,
                "max_steps": args.max_steps, "chunk": args.chunk}
   config = _load_config(capture.CaptureConfig, args.config, overrides)
+  if args.distributed:
+    import jax
+    jax.distributed.initialize()
   result = capture.run(config, args.out, progress=not args.quiet)
   out = args.out if args.out.endswith(".npz") else args.out + ".npz"
   rate = float(result["recovered"].mean())
@@ -119,6 +122,9 @@ def build_parser():
   p.add_argument("--config", help="JSON file overriding any CaptureConfig key by name")
   p.add_argument("--out", default="capture.npz", help="output .npz (default ./capture.npz)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
+  p.add_argument("--distributed", action="store_true",
+                 help="one of several hosts (jax.distributed.initialize()); each runs its "
+                 "share of the chunks into the same, shared --out folder")
   p.set_defaults(func=_capture)
 
   p = sub.add_parser("compare", help="capture maps over the same grid, side by side",

@@ -1,0 +1,43 @@
+"""The capture sweep split over 4 forced host devices gives the single-device map.
+
+A subprocess runs with XLA_FLAGS=--xla_force_host_platform_device_count=4
+(the flag must be set before JAX starts), so the scenarios of each chunk are
+split over 4 CPU devices by `capture.shard`; this process, on one device,
+runs the same config. Every outcome array must agree bit for bit.
+"""
+
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+
+from dcmjax import capture
+
+CONFIG = dict(directions=6, magnitude=(0.0, 300.0, 5), horizon=2.5, chunk=16)
+SCRIPT = """
+import sys, jax
+assert len(jax.devices()) == 4, jax.devices()
+from dcmjax import capture
+scen = capture.shard(jax.numpy.zeros((8, 3)))
+assert len(scen.sharding.device_set) == 4
+capture.run(capture.CaptureConfig(**CONFIG), sys.argv[1], progress=False)
+"""
+
+
+def test_four_devices_give_the_single_device_map(tmp_path):
+  assert len(jax.devices()) == 1
+  single = capture.run(capture.CaptureConfig(**CONFIG), str(tmp_path / "one.npz"), progress=False)
+  out = str(tmp_path / "four.npz")
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+             JAX_PLATFORMS="cpu",
+             PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+  done = subprocess.run([sys.executable, "-c", f"CONFIG = {CONFIG!r}\n" + SCRIPT, out], env=env,
+                        capture_output=True, text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-3000:]
+  four = np.load(out)
+  for key in ("recovered", "reason", "steps", "step_foot", "step_pos", "step_time",
+              "fall_time", "time_to_rest", "peak_dcm_error"):
+    np.testing.assert_array_equal(four[key], single[key], err_msg=key)
+  assert 0 < single["recovered"].mean() < 1  # a map with both outcomes
