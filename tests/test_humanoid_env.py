@@ -99,3 +99,33 @@ def test_reset_observation_matches_the_model(env):
   assert abs(env.mass - 59.0) < 0.5
   with pytest.raises(ValueError, match="substeps"):
     humanoid.HumanoidEnv(env.model, substeps=0)
+
+
+def test_another_humanoid_runs_through_its_spec(env):
+  """A humanoid whose names differ (here thor_lite with every name changed) runs once a
+  `HumanoidSpec` names its parts; the spec's names are what the plant reads."""
+  from envs import humanoid_model as hm
+  with open(hm.MODEL_PATH) as f:
+    xml = f.read()
+  renamed = xml.replace("left_", "l_").replace("right_", "r_").replace('"pelvis"', '"base"')
+  other = hm.load_model_from_string(renamed)
+  ren = lambda n: n.replace("left_", "l_").replace("right_", "r_")
+  spec = hm.HumanoidSpec(
+      pelvis_body="base", foot_sites=tuple(map(ren, hm.THOR_LITE_SPEC.foot_sites)),
+      corner_sites=tuple(tuple(map(ren, c)) for c in hm.THOR_LITE_SPEC.corner_sites),
+      leg_joints=tuple(map(ren, hm.THOR_LITE_SPEC.leg_joints)),
+      actuators=tuple(map(ren, hm.THOR_LITE_SPEC.actuators)))
+  with pytest.raises(ValueError, match="'pelvis' missing"):
+    humanoid.HumanoidEnv(other)  # the bundled spec's names are not there
+  mirrored = humanoid.HumanoidEnv(other, spec)
+  with jax.enable_x64(False):
+    obs = jax.jit(mirrored.reset)(jax.random.key(0),
+                                  lip.quiet_stance(push.push(0.0, 0.0))).obs
+  # Against MuJoCo C on the bundled model, by the bundled names.
+  stand = hm.stand_data(env.model)
+  site = lambda n: stand.site_xpos[mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_SITE, n)]
+  np.testing.assert_allclose(np.asarray(obs.feet), [site("right_foot")[:2], site("left_foot")[:2]],
+                             atol=1e-5)
+  np.testing.assert_allclose(np.asarray(obs.com), stand.subtree_com[0], atol=1e-5)
+  assert np.all(np.asarray(obs.contact))
+  assert mirrored.idx.pelvis == env.idx.pelvis and mirrored.mass == env.mass
