@@ -208,7 +208,9 @@ def test_lateral_push_picks_the_inward_right_step():
 def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
   scen = pushes([0.0, 900.0], [0.0, 1.0], duration=0.5)
   scen = scen._replace(com_vel=scen.com_vel.at[0].set(jnp.nan))
-  out, rec = rollout.rollout(PLANT, PARAMS, scen, 2.0, record=True)
+  # Traced, as a blow-up inside a larger program would be: a concrete NaN input is
+  # rejected up front (test_bad_rollout_input).
+  out, rec = jax.jit(lambda s: rollout.rollout(PLANT, PARAMS, s, 2.0, record=True))(scen)
   assert not np.any(np.asarray(out.recovered))
   assert rollout.REASONS[int(out.reason[0])] == "nan"
   assert rollout.REASONS[int(out.reason[1])] in ("diverged", "step_limit")
