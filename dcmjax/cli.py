@@ -135,8 +135,9 @@ def build_parser():
   p.add_argument("--out", default="compare.png", help="output PNG (default ./compare.png)")
   p.set_defaults(func=_compare)
 
-  from dcmjax import simulate
+  from dcmjax import simulate, tune
   simulate.add_parser(sub)
+  tune.add_parser(sub)
 
   p = sub.add_parser("experiment", help="the paper's experiments on the MJX humanoid",
                      description="Runs one of the paper's experiments on the MJX humanoid and "

@@ -1,12 +1,12 @@
 """Gain tuning through differentiable push-recovery rollouts (issue 5).
 
 `make_loss("lip")` gives `(loss, params0)`: `loss(params)` is a pure scalar
-function of a `Gains` pytree in natural units (1/s, Hz, N, m), and `params0`
-the paper's gains. `fit` descends its gradient (optax Adam in log space);
-`cma_es` and `random_search` are the zeroth-order baselines on the same
-rollout budget; `run` (`dcmjax tune`) tunes, compares on held-out pushes and
-writes gains.json, result.json and loss curves; `load_gains` reads a
-gains.json onto a `ControllerParams`.
+function of a `Gains` pytree in natural units (1/s, Hz, N, m, as the
+`ControllerParams` fields), and `params0` the paper's gains. `fit` descends
+its gradient (optax Adam in log space); `cma_es` and `random_search` are the
+zeroth-order baselines on the same rollout budget; `run` (`dcmjax tune`)
+tunes, compares on held-out pushes and writes gains.json, result.json and
+loss curves; `load_gains` reads a gains.json onto a `ControllerParams`.
 
 The rollout. Each scenario is quiet double stance and one push, drawn from a
 seeded distribution (`PushDistribution`: magnitude, direction, onset,
@@ -35,19 +35,26 @@ over the horizon T (means over its N = T/dt control steps; x-y throughout):
   J_fall = (1/T)∫ s·softplus((d − b)/s) dt  m   falling surrogate: d the DCM's distance
                                               outside the support polygon, b = 0.3 m
                                               the capture bound (a recovering step
-                                              keeps d below it), s = 0.02 m; a fall
-                                              (d > 1 m) freezes d there for the rest
-                                              of the horizon; w = 100 /m.
+                                              keeps d about below it), s = 0.02 m;
+                                              w = 100 /m.
 
+After a fall (the DCM 1 m outside the polygon, `rollout.Limits`) J_dcm, J_vrp
+and J_cop stop accumulating and d stays at its last value for the rest of
+the horizon, so a fall costs about (1 − b)·w per unit of the horizon left.
 `Weights` holds the weights, `LossConfig` b and s. The DOB's deadband is
 smoothed (`tracking.dob_estimate`, width `smoothing`, 1 N) inside the loss.
 
 Gradients. The loss is piecewise smooth in the gains: the discrete events
 (the step trigger's control step, the QP's choice of stance foot, the fall's
 control step) are piecewise constant in them, and `jax.grad` gives the
-derivative within a piece, the pathwise one. So the trigger margin, which
-enters only the trigger's comparison, has a zero gradient: the gradient
-method leaves it where it is, the zeroth-order baselines move it.
+derivative within a piece, the pathwise one. `loss_and_grad` computes the
+same derivative in forward mode (one rollout carrying the ~20 tangents),
+whose program compiles in about a third of reverse mode's time. The trigger
+margin enters only the trigger's comparison, so its gradient is zero; yet
+it is the loss's strongest lever (it decides whether and when to step), so
+`fit` searches it without derivatives (a scan, then ±δ steps). The jumps at
+the events are where the pathwise gradient is blind: see `fit` and `run`'s
+comparison with CMA-ES.
 
 Search space (`Space`): θ = ln p on the free entries of the flat parameter
 vector, in a box (`BOUNDS`, a factor of 10 either way of the paper's values
@@ -56,6 +63,8 @@ projection). For the reduced-order model the z entries are fixed: its CoM
 height is constant, so they change nothing.
 """
 
+import concurrent.futures
+import dataclasses
 import functools
 import json
 import math
@@ -165,27 +174,38 @@ class Weights(NamedTuple):
 
 
 class LossConfig(NamedTuple):
+  """The falling surrogate's shape (module docstring)."""
   fall_bound: float = 0.3    # m, b: the DCM's distance outside the support polygon that a
                              #   recovering step stays within
   fall_width: float = 0.02   # m, s: the softplus's width
 
 
-class Problem(NamedTuple):
-  """A loss: plant, untuned controller fields, scenarios and the loss's settings."""
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=("env", "base", "scenarios", "keys", "weights", "config",
+                                "smoothing"),
+                   meta_fields=("steps", "max_steps", "remat"))
+@dataclasses.dataclass(frozen=True)
+class Problem:
+  """A loss, as a pytree: plant, untuned controller fields, scenarios, the loss's settings.
+  Problems of one shape (B, steps, dtype) share compiled programs."""
   env: lip.LipEnv
   base: controller.ControllerParams
   scenarios: lip.Scenario   # leading axis B
   keys: jax.Array           # (B,) noise keys
-  steps: int                # control steps of the horizon
-  max_steps: int
   weights: Weights
   config: LossConfig
-  smoothing: float          # N, the deadband's smoothing inside the loss
-  remat: bool               # jax.checkpoint each control step (reverse-mode memory)
+  smoothing: jax.Array      # () N, the deadband's smoothing inside the loss
+  steps: int                # control steps of the horizon (static)
+  max_steps: int            # (static)
+  remat: bool               # jax.checkpoint each control step under reverse mode (static)
 
   @property
   def size(self) -> int:
     return int(self.keys.shape[0])
+
+  @property
+  def dtype(self):
+    return self.env.params.mass.dtype
 
 
 def _rows(mask, new, old):
@@ -212,9 +232,10 @@ def _step_lengths(feet, step_foot, step_pos):
   return total
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "remat"))
-def _simulate(env, params, scenarios, keys, config, steps, max_steps, remat):
+def _simulate(problem: Problem, params: controller.ControllerParams):
   """(Terms, rollout.Outcome), each with leading axis B (module docstring)."""
+  env, scenarios, keys, config = problem.env, problem.scenarios, problem.keys, problem.config
+  steps, max_steps = problem.steps, problem.max_steps
   robot = env.robot
   dtype = robot.mass.dtype
   over = lambda fn: jax.vmap(fn, (None, None, 0, 0))
@@ -228,6 +249,7 @@ def _simulate(env, params, scenarios, keys, config, steps, max_steps, remat):
   def body(carry, _):
     env_state, ctrl, mon, acc = carry
     obs = env_state.obs
+    alive = ~mon.fell  # the effort and error terms stop at a fall; the fall term goes on
     # A fallen rollout is frozen: it asks for no more steps (as in rollout.rollout).
     request = over(controller.needs_step)(robot, params, ctrl, obs) & ~mon.fell
     started = jax.lax.cond(
@@ -246,17 +268,25 @@ def _simulate(env, params, scenarios, keys, config, steps, max_steps, remat):
     xi = jax.vmap(dcm.dcm)(obs.com, obs.com_vel, jax.vmap(controller.observed_omega)(obs)[0])
     d = jax.vmap(_excursion)(xi[:, :2], env_state.info["support"])
     s = config.fall_width
+    sq = lambda x: jnp.where(alive, jnp.sum(x[:, :2] ** 2, axis=-1), 0.0)
     acc = Terms(
-        dcm=acc.dcm + jnp.sum((new_ctrl.xi_ref[:, :2] - xi[:, :2]) ** 2, axis=-1),
-        vrp=acc.vrp + jnp.sum((new_ctrl.tracker.commanded[:, :2] * weight) ** 2, axis=-1),
-        cop=acc.cop + jnp.sum((new_env.metrics["cmp"] - new_env.metrics["cop"]) ** 2, axis=-1),
+        dcm=acc.dcm + sq(new_ctrl.xi_ref - xi),
+        vrp=acc.vrp + sq(new_ctrl.tracker.commanded * weight),
+        cop=acc.cop + sq(new_env.metrics["cmp"] - new_env.metrics["cop"]),
         step=acc.step,
         fall=acc.fall + s * jax.nn.softplus((d - config.fall_bound) / s))
     return (new_env, new_ctrl, mon, acc), None
 
-  if remat:
+  if problem.remat:
     body = jax.checkpoint(body, prevent_cse=False)
-  init = (env_state, ctrl, mon, Terms(zero, zero, zero, zero, zero))
+  # Every float carry tied to the parameters by adding exact zeros: jvp and vmap
+  # then find their fixed points over the scan's carry (which carries have
+  # tangents, which are batched) at the first pass, which halves the tracing.
+  anchor = 0.0 * sum(jnp.sum(x) for x in jax.tree.leaves(params)
+                     if jnp.issubdtype(x.dtype, jnp.floating))
+  floating = lambda x: jnp.issubdtype(x.dtype, jnp.floating)
+  init = jax.tree.map(lambda x: x + anchor.astype(x.dtype) if floating(x) else x,
+                      (env_state, ctrl, mon, Terms(zero, zero, zero, zero, zero)))
   (env_state, ctrl, mon, acc), _ = jax.lax.scan(body, init, None, length=steps)
   steps_taken = jax.vmap(_step_lengths)(scenarios.feet.astype(dtype), ctrl.step_foot,
                                         ctrl.step_pos)
@@ -265,11 +295,14 @@ def _simulate(env, params, scenarios, keys, config, steps, max_steps, remat):
   return terms, jax.vmap(rollout._outcome)(ctrl, mon)
 
 
+@jax.jit
+def _simulate_jit(problem, params):
+  return _simulate(problem, params)
+
+
 def simulate(problem: Problem, params: controller.ControllerParams):
   """(Terms, rollout.Outcome) of whole `ControllerParams` (no smoothing added)."""
-  params = rollout._cast(params, problem.env.params.mass.dtype)
-  return _simulate(problem.env, params, problem.scenarios, problem.keys, problem.config,
-                   steps=problem.steps, max_steps=problem.max_steps, remat=problem.remat)
+  return _simulate_jit(problem, rollout._cast(params, problem.dtype))
 
 
 def evaluate(problem: Problem, gains):
@@ -287,6 +320,43 @@ def total(weights: Weights, terms: Terms):
 def objective(problem: Problem, gains) -> jax.Array:
   """The loss (module docstring) of `gains` on the problem's scenarios; a scalar."""
   return total(problem.weights, evaluate(problem, gains)[0])
+
+
+@jax.jit
+def _derivatives(problem: Problem, gains: Gains, directions):
+  """(loss, (D,) its derivatives along the rows of `directions` (D, P) in the flat natural
+  parameters, Terms, Outcome): forward mode, D tangents carried through one rollout."""
+  flat, unravel = ravel_pytree(gains)
+
+  def loss(x):
+    terms, outcome = _simulate(problem, to_controller(problem.base, unravel(x),
+                                                      problem.smoothing))
+    return total(problem.weights, terms), (terms, outcome)
+
+  def along(v):
+    return jax.jvp(loss, (flat,), (v,), has_aux=True)
+
+  value, slopes, aux = jax.vmap(along, out_axes=(None, 0, None))(directions)
+  return value, slopes, *aux
+
+
+def loss_and_grad(problem: Problem, gains, free=None):
+  """(loss, ∂loss/∂gains as a `Gains`, Terms, Outcome) by forward mode, over the entries of
+  the flat parameter vector where `free` ((P,) bool; default all), zero elsewhere.
+
+  The same derivative as `jax.grad(objective)` (reverse mode), from a program that
+  compiles about 3x faster on CPU (it has no transposed rollout), at about the same
+  run time for the ~20 parameters here.
+  """
+  gains = rollout._cast(as_gains(gains, problem.base), problem.dtype)
+  flat, unravel = ravel_pytree(gains)
+  free = np.ones(flat.size, bool) if free is None else np.asarray(free, bool)
+  directions = jnp.asarray(np.eye(flat.size)[free], flat.dtype)
+  # Forward mode needs no checkpoints.
+  value, slopes, terms, outcome = _derivatives(dataclasses.replace(problem, remat=False), gains,
+                                               directions)
+  grad = jnp.zeros_like(flat).at[np.flatnonzero(free)].set(slopes)
+  return value, unravel(grad), terms, outcome
 
 
 def make_problem(model: str = "lip", scenarios=None, *, n: int = 24, seed: int = 0,
@@ -321,9 +391,9 @@ def make_problem(model: str = "lip", scenarios=None, *, n: int = 24, seed: int =
   scenarios = jax.tree.map(
       lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating)
       else jnp.asarray(x), scenarios)
-  return Problem(lip.LipEnv(plant), controller.default_params(dtype), scenarios, keys, steps,
-                 int(max_steps), Weights(*map(float, weights)), LossConfig(*map(float, config)),
-                 float(smoothing), bool(remat))
+  return Problem(lip.LipEnv(plant), controller.default_params(dtype), scenarios, keys,
+                 Weights(*map(float, weights)), LossConfig(*map(float, config)),
+                 jnp.asarray(smoothing, dtype), steps, int(max_steps), bool(remat))
 
 
 def make_loss(model: str = "lip", **options):
@@ -337,11 +407,14 @@ def make_loss(model: str = "lip", **options):
 # --- parameters by name -----------------------------------------------------------
 
 def _names(tree, prefix=""):
-  """The dotted names of a NamedTuple tree's fields."""
+  """The dotted names of a NamedTuple tree's leaves (fields that are None have none)."""
   out = []
   for field in tree._fields:
     value = getattr(tree, field)
-    out += _names(value, f"{prefix}{field}.") if hasattr(value, "_fields") else [prefix + field]
+    if hasattr(value, "_fields"):
+      out += _names(value, f"{prefix}{field}.")
+    elif value is not None:
+      out.append(prefix + field)
   return out
 
 
@@ -437,6 +510,7 @@ def load_gains(path: str, params: controller.ControllerParams) -> controller.Con
 
 # --- the search space -------------------------------------------------------------
 
+EVENT_ONLY = ("trigger_margin",)
 # (lo, hi) where not a factor of 10 either way of the paper's value.
 BOUNDS = {"dob.k_d": (0.05, 1.5), "trigger_margin": (0.002, 0.1), "dob.cutoff": (0.5, 40.0),
           "Q": (1e-5, 0.1), "R": (1e-3, 100.0), "C": (1e-3, 10.0)}
@@ -451,16 +525,23 @@ class Space(NamedTuple):
   names: tuple        # (D,) their names, e.g. "gains.k_xi[0]"
   unravel: object     # flat (P,) -> Gains
 
+  @property
+  def event_only(self) -> np.ndarray:
+    """(D,) bool: entries that reach the loss only through a discrete event (the trigger
+    margin, through the trigger's comparison), so their pathwise gradient is 0."""
+    return np.array([name in EVENT_ONLY for name in self.names])
+
   def theta0(self):
     return np.log(self.base[self.free])
 
   def params(self, theta) -> Gains:
-    """The `Gains` at θ (differentiable)."""
-    flat = jnp.asarray(self.base).at[np.flatnonzero(self.free)].set(jnp.exp(theta))
-    return self.unravel(flat)
+    """The `Gains` at θ (D,)."""
+    flat = self.base.copy()
+    flat[self.free] = np.exp(np.asarray(theta, float))
+    return self.unravel(jnp.asarray(flat))
 
   def clip(self, theta):
-    return jnp.clip(theta, self.lo, self.hi)
+    return np.clip(np.asarray(theta, float), self.lo, self.hi)
 
 
 def search_space(params0: Gains, model: str = "lip") -> Space:
@@ -500,12 +581,13 @@ class History(NamedTuple):
   loss: np.ndarray      # the evaluated loss
   best: np.ndarray      # the lowest loss so far
   wall_s: np.ndarray    # s since the optimiser started (compile included)
+  terms: np.ndarray | None = None  # (E, 5) the mean of each `Terms` term (`fit` only)
 
 
-def _history(losses, walls, batch) -> History:
+def _history(losses, walls, batch, terms=None) -> History:
   losses = np.asarray(losses, float)
   return History(batch * np.arange(1, len(losses) + 1), losses, np.minimum.accumulate(losses),
-                 np.asarray(walls, float))
+                 np.asarray(walls, float), None if terms is None else np.asarray(terms, float))
 
 
 class _Progress:
@@ -530,37 +612,63 @@ class _Progress:
     sys.stderr.flush()
 
 
-def fit(problem: Problem, params0: Gains, steps: int = 40, learning_rate: float = 0.05,
-        space: Space | None = None, progress: bool = False):
+def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float = 0.1,
+        space: Space | None = None, scan: int = 6, search_every: int = 10,
+        search_step: float = math.log(1.5), progress: bool = False):
   """Adam on θ = ln p (`Space`), projected on the box; returns (best Gains, History).
 
-  Each step evaluates the loss and its gradient at the current θ: B rollouts,
-  each run forward and then backward (counted as B rollouts, not 2B; the
-  backward pass's cost shows in History.wall_s). Returned are the parameters
-  of the lowest loss seen.
+  Each step evaluates the loss and its gradient (`loss_and_grad`, forward mode)
+  at the current θ: B rollouts, each carrying the D tangents (counted as B
+  rollouts; the tangents' cost shows in History.wall_s). dL/dθ = p·dL/dp.
+
+  The entries `space.event_only` (the trigger margin) have a zero gradient and
+  a rugged loss, so each is searched instead: first θ and a scan of `scan`
+  points log-spaced over its box (0: none), moving to the best, then every
+  `search_every` steps (0: never) the loss at θ_j ± δ_j, moving to the better
+  if it beats θ, else halving δ_j (from `search_step`). Every evaluation
+  counts its B rollouts. Returned are the parameters of the lowest loss seen.
   """
   if steps < 1:
     raise ValueError(f"steps: must be ≥ 1, got {steps}")
   as_gains(params0, problem.base)
   space = search_space(params0) if space is None else space
-  dtype = problem.env.params.mass.dtype
-  value_and_grad = jax.jit(jax.value_and_grad(lambda th: objective(problem, space.params(th))))
   opt = optax.adam(learning_rate)
-  theta = jnp.asarray(space.theta0(), dtype)
+  theta = space.theta0()
   state = opt.init(theta)
-  losses, walls, best, best_theta = [], [], np.inf, theta
+  delta = np.where(space.event_only, search_step, 0.0)
+  rows, best = [], (np.inf, theta)
   bar = _Progress("gradient", steps, progress)
-  for k in range(steps):
-    value, grad = value_and_grad(theta)
+
+  def evaluate_at(theta):
+    nonlocal best
+    value, grad, parts, _ = loss_and_grad(problem, space.params(theta), space.free)
     value = float(value)
-    losses.append(value)
-    walls.append(time.perf_counter() - bar.start)
-    if value < best:
-      best, best_theta = value, theta
-    bar(k + 1, best)
-    updates, state = opt.update(jnp.where(jnp.isfinite(grad), grad, 0.0), state, theta)
-    theta = space.clip(optax.apply_updates(theta, updates)).astype(dtype)
-  return space.params(best_theta), _history(losses, walls, problem.size)
+    rows.append((value, time.perf_counter() - bar.start, [float(jnp.mean(t)) for t in parts]))
+    if value < best[0]:
+      best = (value, theta)
+    return value, np.asarray(ravel_pytree(grad)[0], float)[space.free] * np.exp(theta)
+
+  for j in np.flatnonzero(space.event_only) if scan else ():
+    grid = [theta] + [space.clip(np.where(np.arange(theta.size) == j, x, theta))
+                      for x in np.linspace(space.lo[j], space.hi[j], scan)]
+    values = [evaluate_at(t)[0] for t in grid]
+    theta = grid[int(np.argmin(values))]
+  for k in range(steps):
+    value, grad = evaluate_at(theta)
+    if search_every and k % search_every == search_every - 1:
+      for j in np.flatnonzero(space.event_only):
+        trials = [space.clip(theta + sign * delta[j] * (np.arange(theta.size) == j))
+                  for sign in (1.0, -1.0)]
+        values = [evaluate_at(t)[0] for t in trials]
+        if min(values) < value:
+          theta, value = trials[int(np.argmin(values))], min(values)
+        else:
+          delta[j] *= 0.5
+    bar(k + 1, best[0])
+    updates, state = opt.update(np.where(np.isfinite(grad), grad, 0.0), state, theta)
+    theta = space.clip(optax.apply_updates(theta, updates))
+  losses, walls, terms = zip(*rows)
+  return space.params(best[1]), _history(losses, walls, problem.size, terms)
 
 
 def random_search(f, lo, hi, theta0, evaluations: int, seed: int = 0, progress=False):
@@ -586,7 +694,8 @@ def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0
 
   Cumulative step-size adaptation, rank-one and rank-μ covariance updates. A
   candidate outside the box is evaluated at its projection, and ranked with a
-  quadratic penalty on its distance, which keeps the mean inside.
+  quadratic penalty on its distance, which keeps the mean inside. The last
+  generation may be cut short by the budget of `evaluations`.
   """
   lo, hi = np.asarray(lo, float), np.asarray(hi, float)
   n, width = len(lo), hi - lo
@@ -607,13 +716,13 @@ def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0
   pc, ps = np.zeros(n), np.zeros(n)
   basis, scale = np.eye(n), np.ones(n)
   losses, walls, best, best_theta = [], [], np.inf, np.asarray(theta0, float)
-  bar = _Progress("CMA-ES", evaluations // lam * lam, progress)
+  bar = _Progress("CMA-ES", evaluations, progress)
   generation = 0
-  while len(losses) + lam <= evaluations:
+  while len(losses) < evaluations:
     y = rng.standard_normal((lam, n)) @ (basis * scale).T
     x = mean + sigma * y
     fitness = []
-    for candidate in x:
+    for candidate in x[:evaluations - len(losses)]:
       inside = np.clip(candidate, 0.0, 1.0)
       theta = lo + inside * width
       value = float(f(theta))
@@ -623,6 +732,8 @@ def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0
         best, best_theta = value, theta
       fitness.append(value + 1e3 * float(np.sum((candidate - inside) ** 2)))
       bar(len(losses), best)
+    if len(fitness) < lam:  # the budget ended within the generation
+      break
     order = np.argsort(fitness)[:mu]
     y_w = w @ y[order]
     mean = mean + sigma * y_w
@@ -660,42 +771,46 @@ CAPTURE_DIRECTIONS = 8                       # over 360°
 CAPTURE_MAGNITUDES = (60.0, 120.0, 180.0, 240.0, 300.0, 360.0)  # N, 0.25 s from 0.1 s
 
 
-def metrics(problem: Problem, params: controller.ControllerParams) -> dict:
-  """RMS DCM error (m, over the scenarios and the horizon), falls and recoveries."""
-  terms, out = simulate(problem, params)
-  fell = np.isfinite(np.asarray(out.fall_time))
+def _report(weights: Weights, terms: Terms, outcome) -> dict:
+  """Held-out numbers: RMS DCM error (m, over the scenarios and the horizon), falls,
+  recoveries, the loss and its terms."""
   return {"rms_dcm_error_m": float(np.sqrt(np.mean(np.asarray(terms.dcm)))),
-          "falls": int(fell.sum()), "recovered": int(np.asarray(out.recovered).sum()),
-          "scenarios": problem.size,
-          "loss": float(total(problem.weights, terms))}
+          "falls": int(np.isfinite(np.asarray(outcome.fall_time)).sum()),
+          "recovered": int(np.asarray(outcome.recovered).sum()),
+          "scenarios": int(np.size(outcome.recovered)),
+          "loss": float(total(weights, terms)),
+          "terms": {name: float(jnp.mean(t)) for name, t in zip(Terms._fields, terms)}}
 
 
-def capture_fraction(problem: Problem, params: controller.ControllerParams) -> dict:
-  """The capture map's area as the share of a direction × magnitude push grid survived (no
-  fall within the horizon) and recovered, run in batches of the problem's size (one
-  compiled program)."""
+def metrics(problem: Problem, params: controller.ControllerParams) -> dict:
+  """`_report` of whole `ControllerParams` (e.g. the paper's, hard deadband)."""
+  return _report(problem.weights, *simulate(problem, params))
+
+
+def capture_grid() -> np.ndarray:
+  """(n, 4) pushes: `CAPTURE_DIRECTIONS` × `CAPTURE_MAGNITUDES`, 0.25 s from 0.1 s."""
   directions = np.arange(CAPTURE_DIRECTIONS) * 360.0 / CAPTURE_DIRECTIONS
-  grid = np.array([(m, d, 0.1, 0.25) for m in CAPTURE_MAGNITUDES for d in directions])
-  size = problem.size
-  count = len(grid)
+  return np.array([(m, d, 0.1, 0.25) for m in CAPTURE_MAGNITUDES for d in directions])
+
+
+def capture_fraction(problem: Problem, outcome_of) -> dict:
+  """The capture map's area as the share of the `capture_grid` pushes survived (no fall
+  within the horizon) and recovered; `outcome_of(problem)` runs a batch of the problem's
+  size (so one compiled program serves every chunk)."""
+  grid = capture_grid()
+  count, size = len(grid), problem.size
   padded = np.concatenate([grid, np.tile(grid[:1], (-count % size, 1))])
   survived, recovered = [], []
-  dtype = problem.env.params.mass.dtype
   for i in range(0, len(padded), size):
-    chunk = problem._replace(scenarios=scenarios_from_pushes(padded[i:i + size], dtype))
-    _, out = simulate(chunk, params)
-    survived.append(~np.isfinite(np.asarray(out.fall_time)))
-    recovered.append(np.asarray(out.recovered))
+    chunk = dataclasses.replace(
+        problem, scenarios=scenarios_from_pushes(padded[i:i + size], problem.dtype))
+    outcome = outcome_of(chunk)
+    survived.append(~np.isfinite(np.asarray(outcome.fall_time)))
+    recovered.append(np.asarray(outcome.recovered))
   survived, recovered = np.concatenate(survived)[:count], np.concatenate(recovered)[:count]
   return {"survived": float(survived.mean()), "recovered": float(recovered.mean()),
-          "grid": {"directions_deg": directions.tolist(),
-                   "magnitudes_N": list(CAPTURE_MAGNITUDES), "onset_s": 0.1,
-                   "duration_s": 0.25}}
-
-
-def _terms_dict(problem, gains):
-  terms, _ = evaluate(problem, gains)
-  return {name: float(jnp.mean(t)) for name, t in zip(Terms._fields, terms)}
+          "pushes": count, "directions": CAPTURE_DIRECTIONS,
+          "magnitudes_N": list(CAPTURE_MAGNITUDES), "onset_s": 0.1, "duration_s": 0.25}
 
 
 def _plot_curves(curves, path, title, heldout=None, target=None):
@@ -704,7 +819,8 @@ def _plot_curves(curves, path, title, heldout=None, target=None):
   import matplotlib.pyplot as plt
 
   fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-  colors = {"gradient (Adam)": "tab:blue", "CMA-ES": "tab:orange", "random search": "tab:green"}
+  colors = {"gradient (Adam) + trigger search": "tab:blue", "gradient alone": "tab:purple",
+            "CMA-ES": "tab:orange", "random search": "tab:green"}
   for name, hist in curves.items():
     color = colors.get(name)
     ax.plot(hist.rollouts, hist.loss, ".", color=color, alpha=0.3, ms=3)
@@ -729,18 +845,33 @@ def _first_reaching(hist: History, target: float):
   return int(hist.rollouts[hit[0]]) if hit.size else None
 
 
-def run(model: str = "lip", out_dir: str = "tune", steps: int = 40, seed: int = 0,
+def _paper_side(heldout: Problem) -> dict:
+  """The paper's controller (hard deadband) on the held-out pushes and the capture grid,
+  and the time of one forward batch (compiled)."""
+  out = {"heldout": metrics(heldout, heldout.base),
+         "capture": capture_fraction(heldout, lambda p: simulate(p, p.base)[1])}
+  start = time.perf_counter()
+  jax.block_until_ready(simulate(heldout, heldout.base))
+  out["forward_batch_s"] = time.perf_counter() - start
+  return out
+
+
+def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 0,
         baselines: bool = False, evaluations: int | None = None, n: int = 24,
-        horizon: float = 2.5, learning_rate: float = 0.05, progress: bool = True) -> dict:
+        horizon: float = 2.5, learning_rate: float = 0.1, progress: bool = True) -> dict:
   """Tunes the gains on n seeded training pushes and writes, in `out_dir`:
 
-  gains.json   the tuned `Gains` by name, natural units (`load_gains` reads it);
+  gains.json   the tuned `Gains` by name, natural units, and the deadband's
+               smoothing (`load_gains` reads it);
   loss.png     training loss against rollouts, held-out loss before and after;
-  compare.png  with `baselines`: the gradient method, CMA-ES and random search,
-               each with `evaluations` loss evaluations (default: `steps`);
+  compare.png  with `baselines`: the gradient method (`fit`), the gradient alone
+               (no trigger-margin search), CMA-ES and random search, each with
+               `evaluations` loss evaluations (default: as many as `fit` made:
+               the same rollout budget);
   result.json  train/held-out losses before and after, rollouts, wall time, the
-               loss terms, and on held-out pushes the paper's gains (hard deadband)
-               against the tuned ones: RMS DCM error, falls, the capture map's area.
+               loss terms, and on n held-out pushes (never trained on) the paper's
+               controller (hard deadband) beside the tuned one: RMS DCM error,
+               falls, recoveries and the capture map's area.
   Returns the result.json dict.
   """
   start = time.perf_counter()
@@ -752,62 +883,85 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 40, seed: int = 
   heldout = make_problem(model, n=n, seed=seed, stream=1, horizon=horizon)
   params0 = from_controller(train.base)
   space = search_space(params0, model)
-  tuned, hist = fit(train, params0, steps, learning_rate, space, progress)
-  fit_s = time.perf_counter() - start
-  os.makedirs(out_dir, exist_ok=True)
-  gains = gains_dict(tuned, train.smoothing)
-  with open(os.path.join(out_dir, "gains.json"), "w") as f:
-    json.dump(gains, f, indent=1)
-  tuned_params = load_gains(os.path.join(out_dir, "gains.json"), train.base)
+  # The paper's side needs no tuning: it runs (and compiles) beside the fit.
+  with concurrent.futures.ThreadPoolExecutor(1) as pool:
+    paper = pool.submit(_paper_side, heldout)
+    tuned, hist = fit(train, params0, steps, learning_rate, space, progress=progress)
+    fit_s = time.perf_counter() - start
+    os.makedirs(out_dir, exist_ok=True)
+    gains = gains_dict(tuned, float(train.smoothing))
+    with open(os.path.join(out_dir, "gains.json"), "w") as f:
+      json.dump(gains, f, indent=1)
+    # Held out, with the fit's program (forward mode; the derivatives are unused).
+    initial = loss_and_grad(heldout, params0, space.free)
+    final = loss_and_grad(heldout, tuned, space.free)
+    capture = capture_fraction(heldout, lambda p: loss_and_grad(p, tuned, space.free)[3])
+    paper = paper.result()
+  terms = lambda row: dict(zip(Terms._fields, map(float, row)))
   result = {
       "model": model, "seed": seed, "steps": steps, "learning_rate": learning_rate,
       "train_initial": float(hist.loss[0]), "train_final": float(hist.best[-1]),
-      "heldout_initial": float(objective(heldout, params0)),
-      "heldout_final": float(objective(heldout, tuned)),
+      "heldout_initial": float(initial[0]), "heldout_final": float(final[0]),
       "rollouts": int(hist.rollouts[-1]),
-      "rollout_counting": "a gradient step is one batch of B rollouts, each run forward and "
-                          "backward; the backward pass is not counted as extra rollouts",
+      "rollout_counting": "every loss evaluation is one batch of B rollouts: a gradient "
+                          "step's is run once, in forward mode, carrying the D parameter "
+                          "tangents (no extra rollouts counted for the derivatives; see "
+                          "timing for their cost), and each trigger-margin search point's "
+                          "is counted as well",
       "scenarios": {"train": n, "heldout": n, "horizon_s": horizon,
                     "distribution": PushDistribution()._asdict(),
                     "train_stream": 0, "heldout_stream": 1},
       "weights": train.weights._asdict(), "loss_config": train.config._asdict(),
-      "deadband_smoothing_N": train.smoothing,
-      "terms": {"train_initial": _terms_dict(train, params0),
-                "train_final": _terms_dict(train, tuned),
-                "heldout_initial": _terms_dict(heldout, params0),
-                "heldout_final": _terms_dict(heldout, tuned)},
-      "heldout": {"paper": metrics(heldout, train.base), "tuned": metrics(heldout, tuned_params)},
-      "capture": {"paper": capture_fraction(heldout, train.base),
-                  "tuned": capture_fraction(heldout, tuned_params)},
-      "search_space": {"free": list(space.names)},
+      "deadband_smoothing_N": float(train.smoothing),
+      "terms": {"train_initial": terms(hist.terms[0]),
+                "train_final": terms(hist.terms[int(np.argmin(hist.loss))]),
+                "heldout_initial": _report(heldout.weights, *initial[2:])["terms"],
+                "heldout_final": _report(heldout.weights, *final[2:])["terms"]},
+      "heldout": {"paper": paper["heldout"], "tuned": _report(heldout.weights, *final[2:])},
+      "capture": {"paper": paper["capture"], "tuned": capture},
+      "search_space": list(space.names),
+      "history": {"rollouts": hist.rollouts.tolist(), "loss": hist.loss.tolist()},
   }
-  curves = {"gradient (Adam)": hist}
+  label = "gradient (Adam) + trigger search"
+  curves = {label: hist}
   _plot_curves(curves, os.path.join(out_dir, "loss.png"), f"{model}: training loss",
                heldout=([0, hist.rollouts[-1]], [result["heldout_initial"],
                                                  result["heldout_final"]]))
   if baselines:
-    evaluations = steps if evaluations is None else int(evaluations)
+    evaluations = len(hist.loss) if evaluations is None else int(evaluations)
     compare = {"evaluations": evaluations, "budget_rollouts": evaluations * train.size}
-    for method, label in (("cma-es", "CMA-ES"), ("random", "random search")):
+    t = time.perf_counter()
+    _, plain = fit(train, params0, evaluations, learning_rate, space, scan=0, search_every=0,
+                   progress=progress)
+    curves["gradient alone"] = plain
+    compare["gradient_alone"] = {"final": float(plain.best[-1]),
+                                 "rollouts": int(plain.rollouts[-1]),
+                                 "wall_s": time.perf_counter() - t}
+    for method, name in (("cma-es", "CMA-ES"), ("random", "random search")):
       t = time.perf_counter()
       best, h = baseline(method, train, space, evaluations, seed, progress)
-      curves[label] = h
+      curves[name] = h
       compare[method] = {"final": float(h.best[-1]), "rollouts": int(h.rollouts[-1]),
-                         "wall_s": time.perf_counter() - t,
-                         "gains": gains_dict(best)}
+                         "wall_s": time.perf_counter() - t, "gains": gains_dict(best),
+                         "heldout": float(objective(heldout, best))}
     target = compare["cma-es"]["final"]
-    reached = _first_reaching(hist, target)
-    compare["gradient"] = {"final": float(hist.best[-1]), "rollouts": int(hist.rollouts[-1]),
-                           "wall_s": float(hist.wall_s[-1]),
-                           "rollouts_to_cma_es_final": reached,
-                           "ratio_to_cma_es_rollouts": None if reached is None else
-                           reached / compare["cma-es"]["rollouts"]}
+    for key, h in (("gradient", hist), ("gradient_alone", plain)):
+      reached = _first_reaching(h, target)
+      compare.setdefault(key, {}).update(
+          final=float(h.best[-1]), rollouts=int(h.rollouts[-1]), wall_s=float(h.wall_s[-1]),
+          rollouts_to_cma_es_final=reached,
+          ratio_to_cma_es_rollouts=None if reached is None else
+          reached / compare["cma-es"]["rollouts"])
     result["baselines"] = compare
     _plot_curves(curves, os.path.join(out_dir, "compare.png"),
                  f"{model}: gradient vs zeroth-order, same rollout budget", target=target)
-  result["timing"] = {"fit_s": fit_s, "gradient_step_s": float(np.diff(hist.wall_s).mean())
-                      if len(hist.wall_s) > 1 else None,
-                      "first_step_s (compile included)": float(hist.wall_s[0])}
+  step_s = float(np.diff(hist.wall_s).mean()) if len(hist.wall_s) > 1 else None
+  result["timing"] = {
+      "fit_s": fit_s, "first_evaluation_s (compile included)": float(hist.wall_s[0]),
+      "evaluation_s (loss and forward-mode gradient of B rollouts)": step_s,
+      "forward_batch_s (loss of B rollouts, no gradient)": paper["forward_batch_s"],
+      "gradient_cost_in_forward_batches": None if step_s is None else
+      step_s / paper["forward_batch_s"]}
   result["wall_s"] = time.perf_counter() - start
   with open(os.path.join(out_dir, "result.json"), "w") as f:
     json.dump(result, f, indent=1, allow_nan=False)
@@ -841,13 +995,13 @@ def add_parser(subparsers):
   p.add_argument("--model", default="lip", metavar="{lip,humanoid}",
                  help="plant: lip, the reduced-order model (default); humanoid: not yet")
   p.add_argument("--out", default="tune", help="output folder (default ./tune)")
-  p.add_argument("--steps", type=int, default=40, help="gradient steps (default 40)")
+  p.add_argument("--steps", type=int, default=20, help="gradient steps (default 20)")
   p.add_argument("--seed", type=int, default=0, help="seed of the training and held-out "
                  "pushes (default 0)")
   p.add_argument("--baselines", action="store_true", help="also run CMA-ES and random search "
                  "on the same rollout budget and plot DIR/compare.png")
   p.add_argument("--evaluations", type=int, help="loss evaluations of each baseline (default: "
-                 "--steps)")
+                 "as many as the gradient method made)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
   p.set_defaults(func=_handler)
   return p

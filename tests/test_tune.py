@@ -68,16 +68,20 @@ def test_the_loop_matches_rollout(problem64):
 
 
 def test_gradient_matches_central_differences(problem64):
-  """Every entry of the tuned pytree, float64, relative error ≤ 1e-4.
+  """Every entry of the tuned pytree, float64, relative error ≤ 1e-4; reverse mode
+  (`jax.grad` of the loss) and forward mode (`tune.loss_and_grad`, what `fit` uses).
 
   The loss is piecewise smooth: the trigger's control step, the QP's stance foot
   and the fall's control step are piecewise constant in the gains, and a
-  difference across a jump would measure the jump. A relative step of 1e-7
-  moves a trigger time by ~1e-7 s, far below the 5 ms control step, so no event
-  flips (checked below, events at p ± h equal those at p); in float64 the
-  rounding error of the difference is ~1e-16·L/h ≈ 1e-9·L. Zero derivatives (the
-  trigger margin: only a comparison; the z entries: the CoM height is constant)
-  are zero in both.
+  difference across such a jump would measure the jump. A relative step of 1e-4
+  shifts these scenarios' trigger and fall times by far less than the 5 ms
+  control step, so no event flips (checked below: the events at p ± h are those
+  at p). It is large enough that rounding (~1e-16·L/h) stays below 1e-6 of the
+  smallest derivative here, and small enough that the truncation error (~h²) is
+  negligible; steps of 1e-3 to 1e-5 agree as well, 1e-7 is rounding noise. Zero
+  derivatives (the trigger margin enters only a comparison; the z entries, as
+  the CoM height is constant; the integral limit, as no integral reaches it
+  here) are zero in both.
   """
   params0 = tune.from_controller(problem64.base)
   flat, unravel = ravel_pytree(params0)
@@ -86,8 +90,11 @@ def test_gradient_matches_central_differences(problem64):
   value, grad = jax.value_and_grad(lambda x: tune.objective(problem64, unravel(x)))(flat)
   grad = np.asarray(grad)
   assert np.all(np.isfinite(grad)), dict(zip(names, grad))  # through the fall too
+  forward_value, forward, _, _ = tune.loss_and_grad(problem64, params0)
+  np.testing.assert_allclose(float(forward_value), float(value), rtol=1e-12)
+  np.testing.assert_allclose(np.asarray(ravel_pytree(forward)[0]), grad, rtol=1e-9, atol=1e-15)
   base = _events(tune.evaluate(problem64, params0)[1])
-  rel = 1e-7
+  rel = 1e-4
   fd = np.zeros_like(grad)
   for i in range(flat.size):
     h = rel * float(flat[i])
@@ -98,12 +105,10 @@ def test_gradient_matches_central_differences(problem64):
         np.testing.assert_array_equal(ev, base[key], err_msg=f"{names[i]}: {key} flipped")
       values.append(float(tune.total(problem64.weights, terms)))
     fd[i] = (values[0] - values[1]) / (2 * h)
-  print("\n" + "\n".join(f"{n:24s} grad {g: .6e}  fd {f: .6e}" for n, g, f in
+  print("\n" + "\n".join(f"{n:24s} grad {g: .8e}  fd {f: .8e}" for n, g, f in
                           zip(names, grad, fd)))
-  scale = np.abs(flat) * np.abs(grad)  # |∂L/∂ln p|: how much each entry matters
-  assert scale.max() > 1e-3 * float(value)
-  np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-12)
-  # Zero exactly where the loss cannot see the entry.
+  np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-15)
+  assert np.count_nonzero(grad) >= 12  # the PI, DOB and QP entries all reach the loss
   for n, g in zip(names, grad):
     if n.startswith("trigger_margin") or n.endswith("[2]"):
       assert g == 0.0, n
@@ -143,11 +148,11 @@ def test_cma_es_and_random_search_on_a_quadratic():
 
 
 def test_fit_lowers_the_loss_and_keeps_the_bounds():
-  problem = tune.make_problem("lip", PUSHES[:2], horizon=1.5)
+  problem = tune.make_problem("lip", PUSHES, horizon=1.0)
   params0 = tune.from_controller(problem.base)
   space = tune.search_space(params0)
   tuned, hist = tune.fit(problem, params0, steps=4, learning_rate=0.1, space=space)
-  assert hist.rollouts.tolist() == [2, 4, 6, 8]
+  assert hist.rollouts.tolist()[:2] == [3, 6]
   assert hist.best[-1] < hist.loss[0]
   theta = np.log(np.asarray(ravel_pytree(tuned)[0], float))[space.free]
   assert np.all(theta >= space.lo - 1e-6) and np.all(theta <= space.hi + 1e-6)
@@ -157,8 +162,8 @@ def test_fit_lowers_the_loss_and_keeps_the_bounds():
 
 def test_run_writes_gains_and_results(tmp_path):
   out = str(tmp_path / "tune")
-  result = tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=2,
-                    progress=False)
+  tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=2,
+           progress=False)
   for name in ("gains.json", "result.json", "loss.png", "compare.png"):
     assert os.path.getsize(os.path.join(out, name)) > 0, name
   with open(os.path.join(out, "result.json")) as f:
@@ -166,7 +171,8 @@ def test_run_writes_gains_and_results(tmp_path):
   for key in ("train_initial", "train_final", "heldout_initial", "heldout_final", "rollouts",
               "wall_s"):
     assert np.isfinite(saved[key]), key
-  assert saved["rollouts"] == 6 and saved["train_final"] <= saved["train_initial"]
+  # θ0, the 6-point trigger-margin scan and 2 steps: 9 batches of 3.
+  assert saved["rollouts"] == 27 and saved["train_final"] <= saved["train_initial"]
   assert set(saved["heldout"]) == {"paper", "tuned"}
   assert "rms_dcm_error_m" in saved["heldout"]["tuned"]
   with open(os.path.join(out, "gains.json")) as f:
