@@ -160,14 +160,6 @@ def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
   return dataclasses.replace(config, **model)
 
 
-def replans(config: CaptureConfig) -> bool:
-  if config.replan is None:
-    return config.model == "humanoid"
-  if not isinstance(config.replan, bool):
-    raise ValueError(f"replan: expected true, false or null, got {config.replan!r}")
-  return config.replan
-
-
 def check(config: CaptureConfig, plant=None):
   """ValueError naming the key for anything a sweep cannot run with."""
   if config.model not in MODELS:
@@ -177,7 +169,7 @@ def check(config: CaptureConfig, plant=None):
   if config.model == "humanoid" and config.space != "push":
     raise ValueError("space: the humanoid starts from its stand keyframe, so only push "
                      "space (dcm space sets an initial DCM)")
-  replans(config)
+  rollout.replans(config.model, config.replan)
   for name in ("omega", "mass", "swing_time", "double_support", "final_double_support", "dt",
                "horizon"):
     value = getattr(config, name)
@@ -424,7 +416,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
       rows = np.minimum(np.arange(lo, lo + padded), total - 1)  # pad the last chunk
       scen = shard(_scenarios(config, {k: v[rows] for k, v in flat.items()}), devices)
       outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
-                                   max_steps=config.max_steps, replan=replans(config))
+                                   max_steps=config.max_steps,
+                                   replan=rollout.replans(config.model, config.replan))
       arrays = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
       _atomic_save(path, **arrays)
       ran += 1

@@ -246,6 +246,16 @@ def rollout(plant, params: controller.ControllerParams, scenarios: lip.Scenario,
                   bool(replan))
 
 
+def replans(model: str, replan) -> bool:
+  """A config's `replan`: true or false as given; None (null) for the model's default,
+  on for the humanoid, off (the paper) for the reduced-order model."""
+  if replan is None:
+    return model == "humanoid"
+  if not isinstance(replan, bool):
+    raise ValueError(f"replan: expected true, false or null, got {replan!r}")
+  return replan
+
+
 def _check_finite(scenarios: lip.Scenario):
   """ValueError naming a scenario field with NaN or inf (concrete arrays only: under a
   trace, values are unknown)."""

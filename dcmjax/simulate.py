@@ -111,15 +111,6 @@ def _check_model(model):
     raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
 
 
-def replans(config) -> bool:
-  """Whether the loop re-solves the footstep during a swing (`SimulateConfig.replan`)."""
-  if config.replan is None:
-    return config.model == "humanoid"
-  if not isinstance(config.replan, bool):
-    raise ValueError(f"replan: expected true, false or null, got {config.replan!r}")
-  return config.replan
-
-
 def build(config: SimulateConfig):
   """Validated (plant, controller params, scenario, pushes (P, 4)); ValueError names a bad key."""
   import jax.numpy as jnp
@@ -136,7 +127,7 @@ def build(config: SimulateConfig):
   _integer("seed", config.seed, 0)
   noise = _number("ldot_noise", config.ldot_noise, nonnegative=True)
   width = _number("stance_width", config.stance_width, positive=True)
-  replans(config)
+  rollout_lib.replans(config.model, config.replan)
   if config.model == "humanoid":
     from dcmjax import wholebody
     from envs import humanoid
@@ -190,7 +181,7 @@ def simulate(config: SimulateConfig, built=None):
   keys = jax.random.key(int(config.seed))[None]
   outcome, rec = rollout.rollout(plant, params, batched, float(config.horizon), keys=keys,
                                  max_steps=int(config.max_steps), record=True,
-                                 replan=replans(config))
+                                 replan=rollout.replans(config.model, config.replan))
   outcome = {k: np.asarray(v)[0] for k, v in outcome._asdict().items()}
   series = {k: np.asarray(v)[0] for k, v in rec._asdict().items() if k != "plant"}
   series.update({k: np.asarray(v)[0] for k, v in rec.plant.items()})
