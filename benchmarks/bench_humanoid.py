@@ -14,10 +14,14 @@ core and on one thread.
 One env-step is one robot advanced one control step (2 physics steps of
 4 ms). Controller overhead = full stack time / physics time − 1.
 
+`--impls jax warp` times both MJX implementations (MJX-Warp needs
+`warp-lang`: `pip install "mujoco-mjx[warp]"`), on the same model and batches.
+
 `--cache-check` also times the full stack's first call in two fresh
 processes sharing one new persistent compilation cache: cold, then warm.
 
   PYTHONPATH=. python benchmarks/bench_humanoid.py [--batches 1 64 512 4096] [--horizon 1.0]
+      [--impls jax warp]
 """
 
 import argparse
@@ -128,33 +132,37 @@ def main():
                       default=[1, 64, 512, 4096])
   parser.add_argument("--horizon", type=float, default=1.0, help="s")
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--impls", nargs="+", default=["jax"], choices=humanoid.IMPLS,
+                      help="MJX implementations to time (default: jax)")
   parser.add_argument("--cache-check", action="store_true")
   args = parser.parse_args()
   jax.config.update("jax_enable_x64", False)
-  env = humanoid.HumanoidEnv()
-  plant = wholebody.HumanoidPlant(env)
+  envs = {impl: humanoid.HumanoidEnv(impl=impl) for impl in args.impls}
+  env = envs[args.impls[0]]
   steps = int(round(args.horizon / env.dt))
   threads = os.cpu_count() or 1
   rows = []
   for batch in args.batches:
-    fn, arg = physics(env, steps, batch)
-    first_p, wall_p = timed(fn, arg, repeats=args.repeats)
-    fn, arg = full_stack(plant, args.horizon, batch)
-    first_f, wall_f = timed(fn, arg, repeats=args.repeats)
     c_all = mujoco_c(env, steps, batch, threads)
     c_one = mujoco_c(env, steps, batch, 1)
-    rows.append((batch, first_p - wall_p, batch * steps / wall_p, first_f - wall_f,
-                 batch * steps / wall_f, wall_f / wall_p - 1.0, 1.0 / c_all, 1.0 / c_one))
+    for impl, e in envs.items():
+      fn, arg = physics(e, steps, batch)
+      first_p, wall_p = timed(fn, arg, repeats=args.repeats)
+      fn, arg = full_stack(wholebody.HumanoidPlant(e), args.horizon, batch)
+      first_f, wall_f = timed(fn, arg, repeats=args.repeats)
+      rows.append((impl, batch, first_p - wall_p, batch * steps / wall_p, first_f - wall_f,
+                   batch * steps / wall_f, wall_f / wall_p - 1.0, 1.0 / c_all, 1.0 / c_one))
+      print(f"done: {impl} batch {batch}", file=sys.stderr, flush=True)
   print(f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}")
   print(f"machine: {machine()}; JAX backend: {jax.default_backend()}")
   print(f"horizon {args.horizon} s = {steps} control steps of {env.dt * 1e3:.0f} ms; "
         f"MuJoCo C on {threads} threads and on 1\n")
-  print("| batch | MJX physics env-steps/s | full stack env-steps/s | controller overhead | "
+  print("| MJX impl | batch | MJX physics env-steps/s | full stack env-steps/s | controller overhead | "
         f"C MuJoCo ({threads} threads) | C MuJoCo (1 thread) | full stack / C ({threads}) | "
         "compile: physics, full stack (s) |")
-  print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-  for batch, cp, rp, cf, rf, overhead, c_all, c_one in rows:
-    print(f"| {batch:,} | {rp:.3g} | {rf:.3g} | {100 * overhead:.0f}% | {c_all:.3g} | "
+  print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+  for impl, batch, cp, rp, cf, rf, overhead, c_all, c_one in rows:
+    print(f"| {impl} | {batch:,} | {rp:.3g} | {rf:.3g} | {100 * overhead:.0f}% | {c_all:.3g} | "
           f"{c_one:.3g} | {rf / c_all:.2f} | {cp:.0f}, {cf:.0f} |")
   if args.cache_check:
     cold, warm = cache_check(args.horizon)

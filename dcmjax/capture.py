@@ -41,6 +41,7 @@ folder, and each host assembles the map once every chunk is there.
 
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import math
 import os
@@ -107,6 +108,8 @@ class CaptureConfig:
   chunk: int = 0                                # scenarios per chunk; 0: from memory
   replan: bool | None = None                    # re-solve the footstep during the swing;
                                                 #   None: on for the humanoid only
+  backend: str | None = None                    # the humanoid's physics: "jax" (MJX-JAX) or
+                                                #   "warp" (MJX-Warp); None: default_backend()
 
   VARIABLE_LENGTH = ("corners", "other_foot_corners", "duration", "onset")
 
@@ -126,10 +129,22 @@ def _values(name, values):
   return values
 
 
-def _humanoid_plant():
+# The faster MJX implementation of the full stack on one GPU (benchmarks/RESULTS.md, issue 6).
+GPU_BACKEND = "jax"
+
+
+def default_backend() -> str:
+  """The humanoid's physics when the config names none: MJX-JAX on a CPU, `GPU_BACKEND`
+  on a GPU (MJX-JAX there too when warp-lang is not installed)."""
+  if jax.default_backend() == "gpu" and importlib.util.find_spec("warp") is not None:
+    return GPU_BACKEND
+  return "jax"
+
+
+def _humanoid_plant(backend: str | None = None):
   from dcmjax import wholebody
   from envs import humanoid
-  return wholebody.HumanoidPlant(humanoid.HumanoidEnv())
+  return wholebody.HumanoidPlant(humanoid.HumanoidEnv(impl=backend or default_backend()))
 
 
 def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
@@ -140,8 +155,11 @@ def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
   box, its control period; a key set to anything else is an error.
   """
   if config.model != "humanoid":
+    if config.backend is not None:
+      raise ValueError(f"backend: only the humanoid has an MJX backend; model "
+                       f"{config.model!r} takes none, got {config.backend!r}")
     return config
-  plant = _humanoid_plant() if plant is None else plant
+  plant = _humanoid_plant(config.backend) if plant is None else plant
   robot, env = plant.robot, plant.env
   feet = env.reset(jax.random.key(0), lip.quiet_stance(push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet
   feet = np.round(np.asarray(feet, float), 6)
@@ -157,7 +175,7 @@ def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
     if not (same(given, value) or (np.shape(given) == np.shape(getattr(default, key))
                                    and same(given, getattr(default, key)))):
       raise ValueError(f"{key}: the humanoid's comes from its model ({value}); got {given}")
-  return dataclasses.replace(config, **model)
+  return dataclasses.replace(config, backend=env.impl, **model)
 
 
 def check(config: CaptureConfig, plant=None):
@@ -217,27 +235,46 @@ def build(config: CaptureConfig, plant=None):
   if made already) is used as it is."""
   stance = np.asarray(config.stance, float)
   corners = np.asarray(config.corners, float)
+  if config.model == "humanoid":
+    plant = _humanoid_plant(config.backend) if plant is None else plant
+  else:
+    plant = lip.default_params(
+        dt=config.dt, ldot_noise=config.ldot_noise, mass=config.mass,
+        height=dcm.GRAVITY / config.omega**2, cmp_offset_max=config.cmp_offset_max)
+    plant = plant._replace(foot=jnp.asarray(corners - stance, jnp.float32))
+  return plant, controller_params(config)
+
+
+def controller_params(config: CaptureConfig) -> controller.ControllerParams:
+  """The config's `ControllerParams` (float32)."""
   f = lambda x: jnp.asarray(x, jnp.float32)
   try:
-    if config.model == "humanoid":
-      plant = _humanoid_plant() if plant is None else plant
-    else:
-      plant = lip.default_params(
-          dt=config.dt, ldot_noise=config.ldot_noise, mass=config.mass,
-          height=dcm.GRAVITY / config.omega**2, cmp_offset_max=config.cmp_offset_max)
-      plant = plant._replace(foot=f(corners - stance))
     gains = tracking.PIGains(**{k: f(v) for k, v in config.gains.items()})
     dob = tracking.DOBParams(**{k: f(v) for k, v in config.dob.items()})
   except TypeError as e:
     raise ValueError(f"gains/dob: {e}") from None
-  params = controller.default_params()._replace(
+  return controller.default_params()._replace(
       gains=gains, dob=dob, Q=f(config.Q), R=f(config.R), C=f(config.C),
       step_min=f(config.step_min), step_max=f(config.step_max),
       trigger_margin=f(config.trigger_margin), plan_margin=f(config.plan_margin),
       preview=f(config.preview),
       timing=trajectory.StepTiming(f(config.swing_time), f(config.double_support),
                                    f(config.final_double_support)))
-  return plant, params
+
+
+def with_gains(config: CaptureConfig, path: str) -> CaptureConfig:
+  """The config with the values of a gains.json (`dcmjax tune`'s, read by
+  `tune.load_gains`) in its keys gains, dob, Q, R, C and trigger_margin, so that
+  the map's .npz records the gains it ran with."""
+  from dcmjax import tune
+
+  params = tune.load_gains(path, controller_params(config))
+  plain = lambda t: {k: np.asarray(v, float).tolist() for k, v in t._asdict().items()
+                     if v is not None}
+  vector = lambda x: tuple(np.asarray(x, float).tolist())
+  return dataclasses.replace(config, gains=plain(params.gains), dob=plain(params.dob),
+                             Q=vector(params.Q), R=vector(params.R), C=vector(params.C),
+                             trigger_margin=float(params.trigger_margin))
 
 
 def grid(config: CaptureConfig):
@@ -368,7 +405,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
 
   The humanoid's plant keys are its model's (`plant_config`); the .npz's
   config holds those."""
-  humanoid = _humanoid_plant() if config.model == "humanoid" else None
+  humanoid = _humanoid_plant(config.backend) if config.model == "humanoid" else None
   config = plant_config(config, humanoid)
   check(config, humanoid)
   phases = config.swing_time + config.double_support + config.final_double_support

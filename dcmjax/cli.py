@@ -56,8 +56,10 @@ def _capture(args):
   overrides = {"model": args.model, "space": args.space, "directions": args.directions,
                "magnitude": args.magnitude, "offset": args.offset, "duration": args.duration,
                "onset": args.onset, "horizon": args.horizon, "dt": args.dt,
-               "max_steps": args.max_steps, "chunk": args.chunk}
+               "max_steps": args.max_steps, "chunk": args.chunk, "backend": args.backend}
   config = _load_config(capture.CaptureConfig, args.config, overrides)
+  if args.gains is not None:
+    config = capture.with_gains(config, args.gains)
   if args.distributed:
     import jax
     jax.distributed.initialize()
@@ -119,6 +121,11 @@ def build_parser():
   p.add_argument("--dt", type=float, help="control period, s (default 0.005)")
   p.add_argument("--max-steps", type=int, help="steps a rollout may take (default 2)")
   p.add_argument("--chunk", type=int, help="scenarios per chunk (default: from memory)")
+  p.add_argument("--backend", choices=("jax", "warp"),
+                 help="the humanoid's physics: jax (MJX-JAX) or warp (MJX-Warp, needs "
+                 "warp-lang); default: jax on a CPU, the faster one on a GPU")
+  p.add_argument("--gains", metavar="FILE", help="a gains.json from `dcmjax tune`: its values "
+                 "replace the gains, dob, Q, R, C and trigger_margin keys")
   p.add_argument("--config", help="JSON file overriding any CaptureConfig key by name")
   p.add_argument("--out", default="capture.npz", help="output .npz (default ./capture.npz)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -149,8 +156,10 @@ def build_parser():
   p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
   p.add_argument("--video", metavar="FILE", help="step experiments: also render the rollout "
                  "to FILE (.gif; .mp4 needs ffmpeg)")
+  p.add_argument("--gains", metavar="FILE", help="a gains.json from `dcmjax tune` to run with "
+                 "instead of the paper's gains")
   p.set_defaults(func=lambda args: __import__("dcmjax.experiment").experiment.run(
-      args.name, args.out, args.video))
+      args.name, args.out, args.video, args.gains))
   return parser
 
 

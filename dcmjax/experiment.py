@@ -59,21 +59,24 @@ def _summary(series, dt):
   }
 
 
-def run_dob(out_dir: str) -> dict:
+def run_dob(out_dir: str, gains: str | None = None) -> dict:
   import jax
   import jax.numpy as jnp
 
-  from dcmjax import tracking, wholebody
+  from dcmjax import controller, tune, wholebody
   from envs import humanoid, lip, push
 
   env = humanoid.HumanoidEnv()
   schedule = push.make_schedule(*zip(*DOB_PUSHES))
   scenario = lip.quiet_stance(schedule)
-  dob = tracking.paper_dob_params()
+  params = controller.default_params()
+  if gains is not None:
+    params = tune.load_gains(gains, params)
+  dob = params.dob
   k_d = jnp.stack([dob.k_d, jnp.zeros(3, jnp.float32)])
   with jax.enable_x64(False):
     run = jax.jit(jax.vmap(lambda k: wholebody.balance(
-        env, scenario, tracking.paper_pi_gains(), dob._replace(k_d=k), DOB_HORIZON)))
+        env, scenario, params.gains, dob._replace(k_d=k), DOB_HORIZON)))
     series = jax.tree.map(np.asarray, run(k_d))
   runs = {name: {k: v[i] for k, v in series.items()}
           for i, name in enumerate(("with_dob", "without_dob"))}
@@ -138,11 +141,12 @@ def _rms(error, rows):
   return np.sqrt(np.mean(error[rows] ** 2, axis=0)).tolist()
 
 
-def run_step(name: str, out_dir: str, video: str | None = None) -> dict:
+def run_step(name: str, out_dir: str, video: str | None = None,
+             gains: str | None = None) -> dict:
   from dcmjax import simulate
 
   config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
-                                   horizon=STEP_HORIZON)
+                                   horizon=STEP_HORIZON, gains=gains)
   outcome, series = simulate.run(config, out_dir, video)
   t = series["t"]
   steps = []
@@ -171,12 +175,14 @@ def run_step(name: str, out_dir: str, video: str | None = None) -> dict:
   return summary
 
 
-def run(name: str, out_dir: str, video: str | None = None) -> dict:
+def run(name: str, out_dir: str, video: str | None = None, gains: str | None = None) -> dict:
+  """Runs experiment `name` into `out_dir`; `gains`: a gains.json (`dcmjax tune`) to run
+  with instead of the paper's gains."""
   if name not in EXPERIMENTS:
     raise ValueError(f"experiment: {name!r} is not one of {', '.join(EXPERIMENTS)}")
   if name == "dob":
     if video is not None:
       raise ValueError("--video: the dob experiment renders no video (step-forward and "
                        "step-diagonal do)")
-    return run_dob(out_dir)
-  return run_step(name, out_dir, video)
+    return run_dob(out_dir, gains)
+  return run_step(name, out_dir, video, gains)

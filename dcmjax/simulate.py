@@ -55,6 +55,8 @@ class SimulateConfig:
   plan_margin: float = 0.005  # m, CMP box shrink the QP plans with (ours)
   replan: bool | None = None  # re-solve the footstep during the swing (ours); None: on for
                               #   the humanoid, off (the paper) for the reduced-order model
+  gains: str | None = None    # a gains.json (`dcmjax tune`) whose values replace the PI
+                              #   gains, the DOB's and Q, R, C, trigger_margin above
 
 
 def _number(name, value, positive=False, nonnegative=False):
@@ -159,6 +161,9 @@ def build(config: SimulateConfig):
   params = params._replace(timing=type(params.timing)(*[jnp.asarray(t, jnp.float32)
                                                         for t in timing]))
   controller.check_params(params)
+  if config.gains is not None:
+    from dcmjax import tune
+    params = tune.load_gains(config.gains, params)
   # At least two pushes (the others of zero force), so that runs of one and of
   # two pushes share a compiled program.
   padded = np.concatenate([pushes, np.tile([[0.0, 0.0, 0.0, 1.0]], (max(0, 2 - len(pushes)), 1))])
@@ -419,7 +424,8 @@ def _handler(args):
     _check_model(args.model)
   pushes = None if args.push is None else tuple(tuple(p) for p in args.push)
   overrides = {"model": args.model, "pushes": pushes, "horizon": args.horizon,
-               "dt": args.dt, "max_steps": args.max_steps, "ldot_noise": args.noise}
+               "dt": args.dt, "max_steps": args.max_steps, "ldot_noise": args.noise,
+               "gains": args.gains}
   config = cli._load_config(SimulateConfig, args.config, overrides)
   run(config, args.out, args.video)
 
@@ -443,6 +449,8 @@ def add_parser(subparsers):
   p.add_argument("--dt", type=float, help="control period, s (default 0.005)")
   p.add_argument("--max-steps", type=int, help="most reactive steps (default 2)")
   p.add_argument("--noise", type=float, help="std of the l̇ measurement noise, N (default 0)")
+  p.add_argument("--gains", metavar="FILE", help="a gains.json from `dcmjax tune`: its values "
+                 "replace the PI gains, the DOB's, Q, R, C and the trigger margin")
   p.add_argument("--config", help="JSON file overriding any SimulateConfig key by name")
   p.add_argument("--out", default="simulate", help="output folder (default ./simulate)")
   p.add_argument("--video", metavar="FILE", help="the humanoid only: render the rollout to "

@@ -33,7 +33,7 @@ from mujoco import mjx
 from mujoco.mjx._src import support
 
 from dcmjax import controller, dcm, polygon, tracking
-from envs import lip
+from envs import humanoid, lip
 
 
 class WholeBodyGains(NamedTuple):
@@ -142,7 +142,7 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   jac_dot = jax.vmap(lambda p, b: support.jac_dot(m, d, p, b)[0])(corners, bodies)
   Jc = jnp.swapaxes(jac, 1, 2).reshape(-1, m.nv)                                # (3C, nv)
   drift = jnp.einsum("cvk,v->ck", jac_dot, d.qvel).reshape(-1)
-  M, h = support.full_m(m, d), d.qfrc_bias
+  M, h = humanoid.full_m(m, d), d.qfrc_bias
   contact = Jc.T @ f.reshape(-1)
   held = jnp.repeat(in_contact, 3).astype(M.dtype)
   dadr = jnp.asarray(idx.dadr)

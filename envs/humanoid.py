@@ -33,6 +33,14 @@ the largest CoM difference from the default is 0 (the same rollout, bit for
 bit) at 40 N, 7 µm at 60 N and 0.4 mm at 100 N (ξ: 0, 0.2 mm, 1 cm). Under
 150 N, when the robot falls, the two rollouts diverge. Reverse mode also costs
 compile time: about 2 minutes on 2 CPU cores (tests/test_humanoid_grad.py).
+
+`impl="warp"` (issue 6) steps the physics with MJX-Warp (MuJoCo Warp through
+MJX's FFI; needs `warp-lang`, forward only, not differentiable) instead of
+MJX-JAX. The `mjx.Data` keeps the fields the controller reads (positions,
+Jacobian rows `cdof`, `cvel`, `qfrc_bias`), with two differences that
+`full_m` and `_refresh` absorb: Warp stores the mass matrix in MuJoCo's
+sparse layout, and has no `com_vel`, which is computed here by MJX-JAX's
+(it reads only the model's tree, `cdof` and `qvel`).
 """
 
 import copy
@@ -91,10 +99,28 @@ def com_state(m: mjx.Model, d: mjx.Data):
   return com, jnp.sum(mass[:, None] * vel, axis=0) / jnp.sum(mass)
 
 
+def full_m(m: mjx.Model, d: mjx.Data):
+  """The dense (nv, nv) joint-space inertia M from either implementation's data.
+
+  MJX-JAX holds it dense for small models; MJX-Warp (and MJX-JAX for large
+  ones) hold MuJoCo's sparse lower triangle (nM,), `M_rownnz` entries a row
+  at columns `M_colind`, which is scattered here into both triangles.
+  """
+  M = d._impl.M
+  if M.shape == (m.nv, m.nv):
+    return M
+  rows = np.repeat(np.arange(m.nv), np.asarray(m.M_rownnz))
+  lower = jnp.zeros((m.nv, m.nv), M.dtype).at[rows, np.asarray(m.M_colind)].set(M.reshape(-1))
+  return lower + jnp.tril(lower, -1).T
+
+
 def _contact(d: mjx.Data, corner_sites):
   """(2,) bool: a foot is in contact when one of its corners is within 2 mm of the floor."""
   z = d.site_xpos[corner_sites.reshape(-1), 2].reshape(2, -1)
   return jnp.any(z < 2e-3, axis=-1)
+
+
+IMPLS = ("jax", "warp")
 
 
 class HumanoidEnv:
@@ -103,13 +129,19 @@ class HumanoidEnv:
   `differentiable`: one constraint-solver iteration per physics step, so that
   reverse-mode `jax.grad` runs through `step` (`self.model` is then a copy
   with `opt.iterations = 1`; the model passed in is left as it is).
+  `impl`: "jax" (MJX-JAX) or "warp" (MJX-Warp: CUDA GPU or CPU, forward only).
   """
 
   def __init__(self, model: mujoco.MjModel | None = None, spec=humanoid_model.THOR_LITE_SPEC,
-               substeps: int = 2, differentiable: bool = False):
+               substeps: int = 2, differentiable: bool = False, impl: str = "jax"):
+    if impl not in IMPLS:
+      raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
+    if impl == "warp" and differentiable:
+      raise ValueError("impl 'warp' is forward only: differentiable=True needs impl 'jax'")
     # Equal envs share compiled programs (an env is static in jit): the bundled
     # model by name, a model passed in by identity.
-    self._key = ("thor_lite" if model is None else id(model), spec, substeps, differentiable)
+    self._key = ("thor_lite" if model is None else id(model), spec, substeps, differentiable,
+                 impl)
     self.model = humanoid_model.load_model() if model is None else model
     self.differentiable = differentiable
     if differentiable:
@@ -119,7 +151,10 @@ class HumanoidEnv:
     if substeps < 1:
       raise ValueError(f"substeps: must be ≥ 1, got {substeps}")
     self.substeps = substeps
-    self.mjx_model = mjx.put_model(self.model)
+    self.impl = impl
+    self.mjx_model = mjx.put_model(self.model, impl=impl)
+    # com_vel's model: MJX-Warp has no com_vel (see the module docstring).
+    self._jax_model = self.mjx_model if impl == "jax" else mjx.put_model(self.model)
     self.mass = float(self.model.body_subtreemass[0])
     self.dt = float(self.model.opt.timestep) * substeps
     stand = mujoco.MjData(self.model)
@@ -134,6 +169,17 @@ class HumanoidEnv:
   def __hash__(self):
     return hash(self._key)
 
+  def _refresh(self, d: mjx.Data) -> mjx.Data:
+    """mjx.step leaves the kinematics of the state it started from: brings the
+    positions, CoM and cvel up to the new state (no collision or solve)."""
+    m = self.mjx_model
+    d = mjx.com_pos(m, mjx.kinematics(m, d))
+    if self.impl == "jax":
+      return mjx.com_vel(m, d)
+    shell = mjx.make_data(self._jax_model).replace(cdof=d.cdof, qvel=d.qvel)
+    shell = mjx.com_vel(self._jax_model, shell)
+    return d.replace(cvel=shell.cvel, cdof_dot=shell.cdof_dot)
+
   def _observe(self, d: mjx.Data, t, ldot):
     m, idx = self.mjx_model, self.idx
     com, vel = com_state(m, d)
@@ -143,7 +189,7 @@ class HumanoidEnv:
   def reset(self, key, scenario: lip.Scenario) -> State:
     """The stand keyframe; the scenario gives the pushes (feet and CoM come from the model)."""
     m = self.mjx_model
-    d = mjx.make_data(m)
+    d = mjx.make_data(self.model if self.impl == "warp" else m, impl=self.impl)
     d = d.replace(qpos=jnp.asarray(self.stand_qpos, d.qpos.dtype))
     d = mjx.forward(m, d)
     dtype = d.qpos.dtype
@@ -159,9 +205,7 @@ class HumanoidEnv:
     ctrl = jnp.zeros_like(state.data.ctrl).at[idx.actuators].set(torques)
     d = state.data.replace(ctrl=ctrl, xfrc_applied=xfrc)
     d = jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(m, d), d)
-    # mjx.step leaves the kinematics of the state it started from: bring the
-    # positions, CoM and cvel up to the new state (no collision or solve).
-    d = mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+    d = self._refresh(d)
     _, vel = com_state(m, d)
     momentum = self.mass * vel
     ldot = (momentum - state.info["momentum"]) / self.dt
