@@ -64,6 +64,7 @@ height is constant, so they change nothing.
 """
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import json
@@ -183,12 +184,13 @@ class LossConfig(NamedTuple):
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=("env", "base", "scenarios", "keys", "weights", "config",
                                 "smoothing"),
-                   meta_fields=("steps", "max_steps", "remat"))
+                   meta_fields=("steps", "max_steps", "remat", "replan"))
 @dataclasses.dataclass(frozen=True)
 class Problem:
   """A loss, as a pytree: plant, untuned controller fields, scenarios, the loss's settings.
-  Problems of one shape (B, steps, dtype) share compiled programs."""
-  env: lip.LipEnv
+  Problems of one shape (plant, B, steps, dtype) share compiled programs."""
+  env: object               # the plant: `envs.lip.LipEnv` or `dcmjax.wholebody.HumanoidPlant`
+                            #   (`rollout.as_env`'s interface)
   base: controller.ControllerParams
   scenarios: lip.Scenario   # leading axis B
   keys: jax.Array           # (B,) noise keys
@@ -198,6 +200,8 @@ class Problem:
   steps: int                # control steps of the horizon (static)
   max_steps: int            # (static)
   remat: bool               # jax.checkpoint each control step under reverse mode (static)
+  replan: bool = False      # re-solve the footstep during each swing (static;
+                            #   `rollout.replans`: on for the humanoid)
 
   @property
   def size(self) -> int:
@@ -205,7 +209,17 @@ class Problem:
 
   @property
   def dtype(self):
-    return self.env.params.mass.dtype
+    return self.env.robot.mass.dtype
+
+  @property
+  def model(self) -> str:
+    return "lip" if isinstance(self.env, lip.LipEnv) else "humanoid"
+
+
+def _precision(model: str):
+  """The context a model's programs run in: the humanoid (MJX) in float32, whatever the
+  caller's x64 setting (the tests turn x64 on); the reduced-order model as it is."""
+  return jax.enable_x64(False) if model == "humanoid" else contextlib.nullcontext()
 
 
 def _rows(mask, new, old):
@@ -232,14 +246,23 @@ def _step_lengths(feet, step_foot, step_pos):
   return total
 
 
+def _where_any(request, fn, ctrl):
+  """`fn(ctrl)` in the rows where `request`, under one `lax.cond` taken only when some
+  row asks (the step QPs of the whole batch; the outcome is the per-row one)."""
+  return jax.lax.cond(jnp.any(request), lambda c: _rows(request, fn(c), c), lambda c: c, ctrl)
+
+
 def _simulate(problem: Problem, params: controller.ControllerParams):
-  """(Terms, rollout.Outcome), each with leading axis B (module docstring)."""
+  """(Terms, rollout.Outcome), each with leading axis B (module docstring), on any plant
+  with `rollout.as_env`'s interface; with `problem.replan` the footstep is re-solved
+  during the swing as in `rollout.rollout(..., replan=True)`."""
   env, scenarios, keys, config = problem.env, problem.scenarios, problem.keys, problem.config
   steps, max_steps = problem.steps, problem.max_steps
   robot = env.robot
   dtype = robot.mass.dtype
   over = lambda fn: jax.vmap(fn, (None, None, 0, 0))
   env_state = jax.vmap(env.reset)(keys, scenarios)
+  feet0 = env_state.obs.feet  # the plant's (the humanoid's come from its model)
   ctrl = jax.vmap(controller.init, (None, None, 0, 0, 0, None))(
       robot, params, env_state.obs, scenarios.step_now, scenarios.stance, max_steps)
   mon = jax.tree.map(lambda x: jnp.broadcast_to(x, keys.shape), rollout._monitor_init(dtype))
@@ -249,22 +272,26 @@ def _simulate(problem: Problem, params: controller.ControllerParams):
   def body(carry, _):
     env_state, ctrl, mon, acc = carry
     obs = env_state.obs
-    alive = ~mon.fell  # the effort and error terms stop at a fall; the fall term goes on
     # A fallen rollout is frozen: it asks for no more steps (as in rollout.rollout).
     request = over(controller.needs_step)(robot, params, ctrl, obs) & ~mon.fell
-    started = jax.lax.cond(
-        jnp.any(request),
-        lambda c: _rows(request, over(controller.begin_step)(robot, params, c, obs), c),
-        lambda c: c, ctrl)
+    started = _where_any(request, lambda c: over(controller.begin_step)(robot, params, c, obs),
+                         ctrl)
+    if problem.replan:
+      request = jax.vmap(controller.needs_replan, (None, 0, 0))(params, started, obs) & ~mon.fell
+      started = _where_any(
+          request, lambda c: over(controller.replan_step)(robot, params, c, obs), started)
     new_ctrl, command = over(controller.finish)(robot, params, started, obs)
     new_env = jax.vmap(env.step)(env_state, command)
     new_ctrl = jax.vmap(rollout._feedback)(new_ctrl, new_env)
     # The monitor only decides (fell, reason); the freeze is applied here on the
-    # differentiable state, as rollout._check applies it.
+    # differentiable state. The whole plant state is frozen (rollout._check keeps the
+    # observation): the humanoid's physics past a fall, which no term reads, may go
+    # non-finite, and its support polygon is the state's.
     _, mon = jax.vmap(rollout._check, (None, None, 0, 0, 0, 0, 0))(
         robot, rollout.Limits(), *jax.lax.stop_gradient((ctrl, env_state, mon, new_ctrl,
                                                           new_env)))
-    new_env = new_env._replace(obs=_rows(mon.fell, env_state.obs, new_env.obs))
+    new_env = _rows(mon.fell, env_state, new_env)
+    alive = ~mon.fell  # the effort and error terms stop at a fall; the fall term goes on
     xi = jax.vmap(dcm.dcm)(obs.com, obs.com_vel, jax.vmap(controller.observed_omega)(obs)[0])
     d = jax.vmap(_excursion)(xi[:, :2], env_state.info["support"])
     s = config.fall_width
@@ -288,8 +315,7 @@ def _simulate(problem: Problem, params: controller.ControllerParams):
   init = jax.tree.map(lambda x: x + anchor.astype(x.dtype) if floating(x) else x,
                       (env_state, ctrl, mon, Terms(zero, zero, zero, zero, zero)))
   (env_state, ctrl, mon, acc), _ = jax.lax.scan(body, init, None, length=steps)
-  steps_taken = jax.vmap(_step_lengths)(scenarios.feet.astype(dtype), ctrl.step_foot,
-                                        ctrl.step_pos)
+  steps_taken = jax.vmap(_step_lengths)(feet0, ctrl.step_foot, ctrl.step_pos)
   terms = Terms(acc.dcm / steps, acc.vrp / steps, acc.cop / steps, steps_taken,
                 acc.fall / steps)
   return terms, jax.vmap(rollout._outcome)(ctrl, mon)
@@ -302,7 +328,8 @@ def _simulate_jit(problem, params):
 
 def simulate(problem: Problem, params: controller.ControllerParams):
   """(Terms, rollout.Outcome) of whole `ControllerParams` (no smoothing added)."""
-  return _simulate_jit(problem, rollout._cast(params, problem.dtype))
+  with _precision(problem.model):
+    return _simulate_jit(problem, rollout._cast(params, problem.dtype))
 
 
 def evaluate(problem: Problem, gains):
@@ -348,58 +375,101 @@ def loss_and_grad(problem: Problem, gains, free=None):
   compiles about 3x faster on CPU (it has no transposed rollout), at about the same
   run time for the ~20 parameters here.
   """
-  gains = rollout._cast(as_gains(gains, problem.base), problem.dtype)
-  flat, unravel = ravel_pytree(gains)
-  free = np.ones(flat.size, bool) if free is None else np.asarray(free, bool)
-  directions = jnp.asarray(np.eye(flat.size)[free], flat.dtype)
-  # Forward mode needs no checkpoints.
-  value, slopes, terms, outcome = _derivatives(dataclasses.replace(problem, remat=False), gains,
-                                               directions)
-  grad = jnp.zeros_like(flat).at[np.flatnonzero(free)].set(slopes)
-  return value, unravel(grad), terms, outcome
+  with _precision(problem.model):
+    gains = rollout._cast(as_gains(gains, problem.base), problem.dtype)
+    flat, unravel = ravel_pytree(gains)
+    free = np.ones(flat.size, bool) if free is None else np.asarray(free, bool)
+    directions = jnp.asarray(np.eye(flat.size)[free], flat.dtype)
+    # Forward mode needs no checkpoints.
+    value, slopes, terms, outcome = _derivatives(dataclasses.replace(problem, remat=False),
+                                                 gains, directions)
+    grad = jnp.zeros_like(flat).at[np.flatnonzero(free)].set(slopes)
+    return value, unravel(grad), terms, outcome
 
 
-def make_problem(model: str = "lip", scenarios=None, *, n: int = 24, seed: int = 0,
+# Defaults per model: the humanoid's are a handful of pushes over a short horizon
+# (truncated: it ends about when a recovering step lands), so that one loss
+# evaluation and its forward-mode gradient run in seconds on a CPU (compiling
+# takes longer: see the module docstring).
+DEFAULTS = {"lip": {"n": 24, "horizon": 2.5}, "humanoid": {"n": 4, "horizon": 0.75}}
+
+
+def humanoid_plant(differentiable: bool = True):
+  """`dcmjax.wholebody.HumanoidPlant` on `envs.humanoid.HumanoidEnv(differentiable)`,
+  float32 (built with x64 off). `differentiable` (the loss's): one constraint-solver
+  iteration per physics step; False: the model's solver (the true closed loop)."""
+  from dcmjax import wholebody
+  from envs import humanoid
+  with jax.enable_x64(False):
+    return wholebody.HumanoidPlant(humanoid.HumanoidEnv(differentiable=differentiable))
+
+
+def make_problem(model: str = "lip", scenarios=None, *, n: int | None = None, seed: int = 0,
                  stream: int = 0, distribution: PushDistribution = PushDistribution(),
-                 horizon: float = 2.5, dtype=jnp.float32, ldot_noise: float = 0.0,
+                 horizon: float | None = None, dtype=jnp.float32, ldot_noise: float = 0.0,
                  max_steps: int = 2, weights: Weights = Weights(),
                  config: LossConfig = LossConfig(), smoothing: float = 1.0,
-                 remat: bool = True) -> Problem:
+                 remat: bool = True, plant=None, replan: bool | None = None) -> Problem:
   """A `Problem`: `scenarios` ((n, 4) pushes, or an `envs.lip.Scenario` batch), else n
-  drawn from `distribution` with `seed` and `stream` (0 training, 1 held out)."""
-  if model == "humanoid":
-    raise NotImplementedError(
-        "tune: the humanoid is not tunable yet (issue 5, second part); use model 'lip'")
+  drawn from `distribution` with `seed` and `stream` (0 training, 1 held out).
+
+  n and horizon (s) default per model (`DEFAULTS`). model "humanoid": the MJX humanoid
+  under the whole-body controller (`humanoid_plant`, differentiable unless `plant`
+  gives another), float32 only, no l̇ noise; its feet come from its model (the
+  scenarios' feet are unused). `replan` as `rollout.replans` (None: on for the
+  humanoid, off for the reduced-order model).
+  """
   if model not in MODELS:
     raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
+  n = DEFAULTS[model]["n"] if n is None else n
+  horizon = DEFAULTS[model]["horizon"] if horizon is None else horizon
+  if model == "humanoid":
+    if jnp.dtype(dtype) != jnp.float32:
+      raise ValueError(f"dtype: the humanoid runs in float32, got {jnp.dtype(dtype).name}")
+    if ldot_noise:
+      raise ValueError("ldot_noise: the humanoid measures l̇ without noise (use model lip)")
+  replan = rollout.replans(model, replan)
   if scenarios is None:
     if n < 1:
       raise ValueError(f"n: the scenario set is empty (n = {n})")
     scenarios = sample_pushes(n, seed, stream, distribution)
-  if not isinstance(scenarios, lip.Scenario):
-    scenarios = scenarios_from_pushes(scenarios, dtype)
-  batch = int(np.shape(scenarios.feet)[0]) if np.ndim(scenarios.feet) == 3 else 0
-  if batch == 0:
-    raise ValueError("scenarios: the scenario set is empty")
-  if not horizon > 0:
-    raise ValueError(f"horizon: must be > 0 s, got {horizon}")
-  if not smoothing > 0:
-    raise ValueError(f"smoothing: must be > 0 N, got {smoothing}")
-  plant = lip.default_params(ldot_noise=ldot_noise, dtype=dtype)
-  steps = int(round(float(horizon) / float(plant.dt)))
-  keys = jax.vmap(jax.random.key)(jnp.arange(batch) + 1000 * int(seed) + 100 * int(stream))
-  scenarios = jax.tree.map(
-      lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating)
-      else jnp.asarray(x), scenarios)
-  return Problem(lip.LipEnv(plant), controller.default_params(dtype), scenarios, keys,
-                 Weights(*map(float, weights)), LossConfig(*map(float, config)),
-                 jnp.asarray(smoothing, dtype), steps, int(max_steps), bool(remat))
+  with _precision(model):
+    if not isinstance(scenarios, lip.Scenario):
+      scenarios = scenarios_from_pushes(scenarios, dtype)
+    batch = int(np.shape(scenarios.feet)[0]) if np.ndim(scenarios.feet) == 3 else 0
+    if batch == 0:
+      raise ValueError("scenarios: the scenario set is empty")
+    rollout._check_finite(scenarios)
+    if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0):
+      raise ValueError(f"horizon: must be > 0 s, got {horizon}")
+    if not smoothing > 0:
+      raise ValueError(f"smoothing: must be > 0 N, got {smoothing}")
+    if plant is not None:
+      env = rollout.as_env(plant)
+    elif model == "humanoid":
+      env = humanoid_plant()
+    else:
+      env = lip.LipEnv(lip.default_params(ldot_noise=ldot_noise, dtype=dtype))
+    steps = int(round(float(horizon) / float(env.robot.dt)))
+    if steps < 1:
+      raise ValueError(f"horizon: {horizon} s is shorter than one control step "
+                       f"({float(env.robot.dt)} s)")
+    keys = jax.vmap(jax.random.key)(jnp.arange(batch) + 1000 * int(seed) + 100 * int(stream))
+    scenarios = jax.tree.map(
+        lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating)
+        else jnp.asarray(x), scenarios)
+    return Problem(env, controller.default_params(dtype), scenarios, keys,
+                   Weights(*map(float, weights)), LossConfig(*map(float, config)),
+                   jnp.asarray(smoothing, dtype), steps, int(max_steps), bool(remat),
+                   bool(replan))
 
 
 def make_loss(model: str = "lip", **options):
   """(loss, params0): `loss(params)` the scalar loss of a `Gains` pytree in natural units,
-  `params0` the paper's gains. Options: `make_problem`'s (defaults: 24 seeded training
-  pushes, 2.5 s, float32). `model="humanoid"` raises NotImplementedError."""
+  `params0` the paper's gains. Options: `make_problem`'s (defaults `DEFAULTS`: the
+  reduced-order model 24 seeded training pushes over 2.5 s, the humanoid 4 over 0.75 s
+  on the differentiable MJX configuration; float32). The humanoid's loss runs with x64
+  off whatever the caller's setting."""
   problem = make_problem(model, **options)
   return functools.partial(objective, problem), from_controller(problem.base)
 
@@ -813,6 +883,113 @@ def capture_fraction(problem: Problem, outcome_of) -> dict:
           "magnitudes_N": list(CAPTURE_MAGNITUDES), "onset_s": 0.1, "duration_s": 0.25}
 
 
+# --- checks on the true closed loop ------------------------------------------------
+
+CHECK_N = 24                                  # held-out pushes (stream 1)
+CHECK_HORIZON = {"lip": 2.5, "humanoid": 3.0}  # s: long enough that falls show
+HARD_SMOOTHING = 1e-3  # N: a check runs the hard deadband (smoothing None) as this, within
+                       #   1 mN of it, so that all candidates share one compiled program
+
+
+def check_plant(model: str):
+  """The plant a check runs on: the reduced-order model's default, or the humanoid with
+  the model's own contact solver (`humanoid_plant(differentiable=False)`)."""
+  if model not in MODELS:
+    raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
+  if model == "humanoid":
+    return humanoid_plant(differentiable=False)
+  return lip.default_params()
+
+
+def check(candidates: dict, model: str = "humanoid", *, n: int = CHECK_N, seed: int = 0,
+          horizon: float | None = None, max_steps: int = 2, plant=None) -> dict:
+  """Each `ControllerParams` of `candidates` (name → params) on the true closed loop of
+  `model`: `rollout.rollout` (the humanoid's with `replan=True` on
+  `envs.humanoid.HumanoidEnv()`, the model's solver), for `horizon` s (default
+  `CHECK_HORIZON`), on n held-out pushes (`sample_pushes(n, seed, stream=1)`, the
+  ones `run` holds out) and the `capture_grid` pushes, in one batch.
+
+  Returns {"model", "horizon_s", "heldout_pushes", "capture_grid", and per name
+  {"capture_area": the share of the grid survived (no fall within the horizon),
+  "capture_recovered": the share at rest at the end, "rms_dcm_error_m": √ of the
+  mean over the held-out pushes of (1/T)Σ|ξ_r − ξ|² dt (x-y, up to a fall: J_dcm of
+  the module docstring, on the rollout's record), "falls", "recovered" (of
+  "scenarios" held-out pushes), "fall_reasons"}}. A hard deadband runs as
+  `HARD_SMOOTHING`. Runs with x64 off for the humanoid.
+  """
+  if not isinstance(candidates, dict) or not candidates:
+    raise ValueError("candidates: expected a non-empty dict of name → ControllerParams")
+  for name, params in candidates.items():
+    if not isinstance(params, controller.ControllerParams):
+      raise ValueError(f"candidates[{name!r}]: expected ControllerParams, got "
+                       f"{type(params).__name__} (see to_controller, load_gains)")
+    controller.check_params(params)
+  horizon = CHECK_HORIZON.get(model, 0.0) if horizon is None else horizon
+  hard = lambda p: p._replace(dob=p.dob._replace(smoothing=jnp.asarray(
+      HARD_SMOOTHING if p.dob.smoothing is None else p.dob.smoothing, jnp.float32)))
+  if n < 1:
+    raise ValueError(f"n: the held-out set is empty (n = {n})")
+  heldout, grid = sample_pushes(n, seed, 1), capture_grid()
+  with _precision(model):
+    plant = check_plant(model) if plant is None else plant
+    scenarios = scenarios_from_pushes(np.concatenate([heldout, grid]))
+    keys = jax.vmap(jax.random.key)(jnp.arange(len(heldout) + len(grid)) + 1000 * int(seed))
+    out = {"model": model, "horizon_s": float(horizon),
+           "heldout_pushes": {"n": n, "seed": seed, "stream": 1,
+                              "distribution": PushDistribution()._asdict()},
+           "capture_grid": {"pushes": len(grid), "directions": CAPTURE_DIRECTIONS,
+                            "magnitudes_N": list(CAPTURE_MAGNITUDES), "onset_s": 0.1,
+                            "duration_s": 0.25}}
+    for name, params in candidates.items():
+      start = time.perf_counter()
+      outcome, rec = rollout.rollout(plant, hard(params), scenarios, float(horizon), keys=keys,
+                                     max_steps=max_steps, record=True,
+                                     replan=rollout.replans(model, None))
+      fall_time = np.asarray(outcome.fall_time)
+      survived = ~np.isfinite(fall_time)
+      recovered = np.asarray(outcome.recovered)
+      # Up to the fall (the record keeps the observation of a fallen rollout).
+      t = np.asarray(rec.t)
+      error = np.sum((np.asarray(rec.xi_ref) - np.asarray(rec.xi))[..., :2] ** 2, axis=-1)
+      error = np.where(t < fall_time[:, None], error, 0.0)
+      j_dcm = error[:n].sum(axis=1) / t.shape[1]
+      reasons = np.asarray(outcome.reason)[:n]
+      out[name] = {
+          "capture_area": float(survived[n:].mean()),
+          "capture_recovered": float(recovered[n:].mean()),
+          "rms_dcm_error_m": float(np.sqrt(np.mean(j_dcm))),
+          "falls": int((~survived[:n]).sum()), "recovered": int(recovered[:n].sum()),
+          "scenarios": n,
+          "fall_reasons": {rollout.REASONS[r]: int((reasons[~survived[:n]] == r).sum())
+                           for r in np.unique(reasons[~survived[:n]])},
+          "wall_s": time.perf_counter() - start}
+  return out
+
+
+def tuned_params(gains, smoothing=None) -> controller.ControllerParams:
+  """The paper's `ControllerParams` with `gains` (a `Gains` or a gains.json dict) and the
+  deadband smoothing `smoothing` (N; None: that of the dict, else hard)."""
+  if isinstance(gains, dict) and smoothing is None:
+    smoothing = gains.get("dob", {}).get("smoothing") if isinstance(gains.get("dob"), dict) \
+        else None
+  base = controller.default_params()
+  params = to_controller(base, as_gains(gains, base))
+  if smoothing is not None:
+    params = params._replace(dob=params.dob._replace(smoothing=jnp.asarray(smoothing,
+                                                                           jnp.float32)))
+  return params
+
+
+def check_gains_file(path: str, model: str = "humanoid", **options) -> dict:
+  """`check` of a gains.json (`load_gains`, its smoothing included) beside the paper's
+  gains (hard deadband) on `model`'s plant: the cross-check of gains tuned on one plant
+  on the other. Options: `check`'s."""
+  params = load_gains(path, controller.default_params())
+  result = check({"paper": controller.default_params(), "gains": params}, model, **options)
+  result["gains_file"] = os.path.abspath(path)
+  return result
+
+
 def _plot_curves(curves, path, title, heldout=None, target=None):
   import matplotlib
   matplotlib.use("Agg")
@@ -857,9 +1034,11 @@ def _paper_side(heldout: Problem) -> dict:
 
 
 def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 0,
-        baselines: bool = False, evaluations: int | None = None, n: int = 24,
-        horizon: float = 2.5, learning_rate: float = 0.1, progress: bool = True) -> dict:
-  """Tunes the gains on n seeded training pushes and writes, in `out_dir`:
+        baselines: bool = False, evaluations: int | None = None, n: int | None = None,
+        horizon: float | None = None, learning_rate: float = 0.1, progress: bool = True,
+        check_on=(), check_n: int = CHECK_N, check_horizon: dict | None = None) -> dict:
+  """Tunes the gains on n seeded training pushes (n, horizon: `DEFAULTS` of the model)
+  and writes, in `out_dir`:
 
   gains.json   the tuned `Gains` by name, natural units, and the deadband's
                smoothing (`load_gains` reads it);
@@ -868,24 +1047,38 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
                (no trigger-margin search), CMA-ES and random search, each with
                `evaluations` loss evaluations (default: as many as `fit` made:
                the same rollout budget);
-  result.json  train/held-out losses before and after, rollouts, wall time, the
-               loss terms, and on n held-out pushes (never trained on) the paper's
-               controller (hard deadband) beside the tuned one: RMS DCM error,
-               falls, recoveries and the capture map's area.
+  result.json  train/held-out losses before and after (n held-out pushes, never
+               trained on, the loss's horizon), rollouts, wall time, the loss terms;
+               "check": per plant (the model's, then `check_on`'s), the paper's
+               controller (hard deadband) beside the tuned one on the true closed
+               loop (`check`: `check_n` held-out pushes and the capture grid over
+               `check_horizon[plant]` s, default `CHECK_HORIZON`): capture-map area,
+               RMS DCM error, falls. "heldout" and "capture" (paper, tuned): the
+               reduced-order model's on the loss's loop over the loss's n held-out
+               pushes and horizon (hard deadband for the paper); the humanoid's are
+               its check's (the loss's short horizon shows few falls).
   Returns the result.json dict.
   """
   start = time.perf_counter()
-  if model == "humanoid":
-    make_problem(model)  # NotImplementedError, with the message
   if steps < 1:
     raise ValueError(f"steps: must be ≥ 1, got {steps}")
+  check_on = (check_on,) if isinstance(check_on, str) else tuple(check_on)
+  for other in check_on:
+    if other not in MODELS:
+      raise ValueError(f"check_on: {other!r} is not one of {', '.join(MODELS)}")
+  plants = (model,) + tuple(m for m in dict.fromkeys(check_on) if m != model)
+  horizons = {**CHECK_HORIZON, **(check_horizon or {})}
+  check_options = lambda m: dict(n=check_n, seed=seed, horizon=horizons[m])
   train = make_problem(model, n=n, seed=seed, stream=0, horizon=horizon)
   heldout = make_problem(model, n=n, seed=seed, stream=1, horizon=horizon)
+  n, horizon = train.size, train.steps * float(train.env.robot.dt)
   params0 = from_controller(train.base)
   space = search_space(params0, model)
-  # The paper's side needs no tuning: it runs (and compiles) beside the fit.
+  # The reduced-order model's paper side needs no tuning: it runs (and compiles)
+  # beside the fit. The checks run after it: on 2 CPU cores two humanoid programs
+  # compiled at once take longer than one after the other.
   with concurrent.futures.ThreadPoolExecutor(1) as pool:
-    paper = pool.submit(_paper_side, heldout)
+    paper = pool.submit(_paper_side, heldout) if model == "lip" else None
     tuned, hist = fit(train, params0, steps, learning_rate, space, progress=progress)
     fit_s = time.perf_counter() - start
     os.makedirs(out_dir, exist_ok=True)
@@ -895,8 +1088,23 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
     # Held out, with the fit's program (forward mode; the derivatives are unused).
     initial = loss_and_grad(heldout, params0, space.free)
     final = loss_and_grad(heldout, tuned, space.free)
-    capture = capture_fraction(heldout, lambda p: loss_and_grad(p, tuned, space.free)[3])
-    paper = paper.result()
+    if model == "lip":
+      capture = capture_fraction(heldout, lambda p: loss_and_grad(p, tuned, space.free)[3])
+      paper = paper.result()
+  candidates = {"paper": controller.default_params(),
+                "tuned": to_controller(train.base, tuned, train.smoothing)}
+  checks = {}
+  for m in plants:
+    t = time.perf_counter()
+    checks[m] = check(candidates, m, **check_options(m))
+    checks[m]["check_s"] = time.perf_counter() - t
+  if model != "lip":
+    own = checks[model]
+    paper = {"heldout": own["paper"],
+             "capture": {"survived": own["paper"]["capture_area"],
+                         "recovered": own["paper"]["capture_recovered"], **own["capture_grid"]}}
+    capture = {"survived": own["tuned"]["capture_area"],
+               "recovered": own["tuned"]["capture_recovered"], **own["capture_grid"]}
   terms = lambda row: dict(zip(Terms._fields, map(float, row)))
   result = {
       "model": model, "seed": seed, "steps": steps, "learning_rate": learning_rate,
@@ -917,8 +1125,11 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
                 "train_final": terms(hist.terms[int(np.argmin(hist.loss))]),
                 "heldout_initial": _report(heldout.weights, *initial[2:])["terms"],
                 "heldout_final": _report(heldout.weights, *final[2:])["terms"]},
-      "heldout": {"paper": paper["heldout"], "tuned": _report(heldout.weights, *final[2:])},
+      "heldout": {"paper": paper["heldout"],
+                  "tuned": _report(heldout.weights, *final[2:]) if model == "lip"
+                  else checks[model]["tuned"]},
       "capture": {"paper": paper["capture"], "tuned": capture},
+      "check": checks,
       "search_space": list(space.names),
       "history": {"rollouts": hist.rollouts.tolist(), "loss": hist.loss.tolist()},
   }
@@ -956,23 +1167,45 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
     _plot_curves(curves, os.path.join(out_dir, "compare.png"),
                  f"{model}: gradient vs zeroth-order, same rollout budget", target=target)
   step_s = float(np.diff(hist.wall_s).mean()) if len(hist.wall_s) > 1 else None
+  forward_s = paper.get("forward_batch_s")  # the reduced-order model's only
   result["timing"] = {
       "fit_s": fit_s, "first_evaluation_s (compile included)": float(hist.wall_s[0]),
       "evaluation_s (loss and forward-mode gradient of B rollouts)": step_s,
-      "forward_batch_s (loss of B rollouts, no gradient)": paper["forward_batch_s"],
-      "gradient_cost_in_forward_batches": None if step_s is None else
-      step_s / paper["forward_batch_s"]}
+      "forward_batch_s (loss of B rollouts, no gradient)": forward_s,
+      "gradient_cost_in_forward_batches": None if step_s is None or forward_s is None else
+      step_s / forward_s,
+      "check_s (paper and tuned, compile included)": {m: checks[m]["check_s"] for m in plants}}
   result["wall_s"] = time.perf_counter() - start
   with open(os.path.join(out_dir, "result.json"), "w") as f:
     json.dump(result, f, indent=1, allow_nan=False)
   return result
 
 
+def _check_line(check_result: dict, names) -> str:
+  """One line per candidate of a `check` result."""
+  lines = []
+  for name in names:
+    r = check_result[name]
+    lines.append(f"  {check_result['model']} ({check_result['horizon_s']:g} s): {name}: "
+                 f"capture area {100 * r['capture_area']:.0f} %, RMS DCM error "
+                 f"{100 * r['rms_dcm_error_m']:.2f} cm, falls {r['falls']} of {r['scenarios']}")
+  return "\n".join(lines)
+
+
 def _handler(args):
-  if args.model == "humanoid":
-    raise ValueError("--model humanoid: not tunable yet (issue 5, second part); use lip")
+  if args.check:
+    os.makedirs(args.out, exist_ok=True)
+    plants = (args.model,) + tuple(m for m in args.check_on or () if m != args.model)
+    result = {m: check_gains_file(args.check, m) for m in plants}
+    path = os.path.join(args.out, "check.json")
+    with open(path, "w") as f:
+      json.dump(result, f, indent=1, allow_nan=False)
+    print(f"check {args.check}:\n" + "\n".join(_check_line(r, ("paper", "gains"))
+                                                for r in result.values()) + f"\nwrote {path}")
+    return
   result = run(args.model, args.out, args.steps, args.seed, baselines=args.baselines,
-               evaluations=args.evaluations, progress=not args.quiet)
+               evaluations=args.evaluations, progress=not args.quiet,
+               check_on=tuple(args.check_on or ()))
   paper, tuned = result["heldout"]["paper"], result["heldout"]["tuned"]
   print(f"tune {result['model']}: training loss {result['train_initial']:.4g} -> "
         f"{result['train_final']:.4g}, held out {result['heldout_initial']:.4g} -> "
@@ -981,6 +1214,7 @@ def _handler(args):
         f"-> {100 * tuned['rms_dcm_error_m']:.2f} cm, falls {paper['falls']} -> "
         f"{tuned['falls']} of {paper['scenarios']}; wrote {args.out}/gains.json, result.json, "
         f"loss.png" + (", compare.png" if args.baselines else ""))
+  print("\n".join(_check_line(r, ("paper", "tuned")) for r in result["check"].values()))
 
 
 def add_parser(subparsers):
@@ -990,10 +1224,13 @@ def add_parser(subparsers):
       description="Tunes the PI gains, the DOB (gain, cutoff, smoothed deadband), the step "
       "QP's weights Q, R, C and the trigger margin by gradient descent (Adam in log space) "
       "on a differentiable push-recovery loss over seeded pushes; writes DIR/gains.json "
-      "(read by --gains), DIR/result.json (training and held-out losses, held-out RMS DCM "
-      "error and falls against the paper's gains) and loss curves.")
-  p.add_argument("--model", default="lip", metavar="{lip,humanoid}",
-                 help="plant: lip, the reduced-order model (default); humanoid: not yet")
+      "(read by --gains), DIR/result.json (training and held-out losses; on the true "
+      "closed loop, the capture-map area, held-out RMS DCM error and falls against the "
+      "paper's gains) and loss curves. With --check GAINS, tunes nothing: checks a "
+      "gains.json beside the paper's gains and writes DIR/check.json.")
+  p.add_argument("--model", default="lip", choices=MODELS,
+                 help="plant: lip, the reduced-order model (default); humanoid, the MJX "
+                 "humanoid (short horizons on its differentiable configuration)")
   p.add_argument("--out", default="tune", help="output folder (default ./tune)")
   p.add_argument("--steps", type=int, default=20, help="gradient steps (default 20)")
   p.add_argument("--seed", type=int, default=0, help="seed of the training and held-out "
@@ -1002,6 +1239,11 @@ def add_parser(subparsers):
                  "on the same rollout budget and plot DIR/compare.png")
   p.add_argument("--evaluations", type=int, help="loss evaluations of each baseline (default: "
                  "as many as the gradient method made)")
+  p.add_argument("--check-on", action="append", choices=MODELS, metavar="{lip,humanoid}",
+                 help="also check on this plant's true closed loop (repeatable), e.g. gains "
+                 "tuned on lip checked on the humanoid")
+  p.add_argument("--check", metavar="GAINS", help="tune nothing: check this gains.json (and "
+                 "the paper's gains) on --model's plant and those of --check-on")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
   p.set_defaults(func=_handler)
   return p

@@ -129,9 +129,8 @@ def test_default_loss_is_a_pure_scalar_function_of_the_natural_gains():
   assert float(loss(softer)) != float(value)
 
 
-def test_humanoid_is_not_implemented_yet():
-  with pytest.raises(NotImplementedError, match="humanoid"):
-    tune.make_loss("humanoid")
+def test_unknown_model():
+  # The humanoid's loss: tests/test_tune_humanoid.py.
   with pytest.raises(ValueError, match="model"):
     tune.make_loss("thor")
 
