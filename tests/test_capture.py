@@ -107,10 +107,30 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
     (["--directions", "0"], "directions"),
     (["--duration", "0"], "duration"),
     (["--config", "/nonexistent.json"], "cannot read"),
+    (["--gains", "/nonexistent/gains.json"], "gains file /nonexistent/gains.json: cannot read"),
+    (["--backend", "warp"], "backend: only the humanoid"),
 ])
 def test_capture_cli_rejects_bad_input(args, message, tmp_path, capsys):
   assert cli.main(["capture", "--out", str(tmp_path / "m.npz"), *args]) == 2
   assert message in capsys.readouterr().err
+
+
+def test_gains_file_sets_the_config_keys(tmp_path):
+  """with_gains (--gains): a gains.json's values land in the config's keys, so the map's .npz
+  records them; the keys it does not name keep the config's values."""
+  path = tmp_path / "gains.json"
+  path.write_text(json.dumps({"gains": {"k_xi": [3.0, 2.5, 7.5]}, "dob": {"smoothing": 1.0},
+                              "R": [4.0, 0.5], "trigger_margin": 0.03}))
+  config = capture.with_gains(capture.CaptureConfig(Q=(0.002, 0.002)), str(path))
+  assert config.gains["k_xi"] == [3.0, 2.5, 7.5] and config.gains["k_int"] == [0.75] * 3
+  assert config.dob["smoothing"] == 1.0 and config.dob["k_d"] == pytest.approx([1.0, 1.0, 0.7])
+  assert config.R == (4.0, 0.5) and config.Q == pytest.approx((0.002, 0.002))
+  assert config.trigger_margin == pytest.approx(0.03)
+  params = capture.controller_params(config)
+  assert float(params.dob.smoothing) == 1.0 and float(params.gains.k_xi[0]) == 3.0
+  path.write_text(json.dumps({"gains": {"k_p": [1, 1, 1]}}))
+  with pytest.raises(ValueError, match="unknown parameter 'gains.k_p'"):
+    capture.with_gains(capture.CaptureConfig(), str(path))
 
 
 @pytest.mark.parametrize("config, message", [

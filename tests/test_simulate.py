@@ -193,3 +193,28 @@ def test_config_file_sets_pushes_and_flags_win(tmp_path, monkeypatch):
   np.testing.assert_allclose(np.asarray(scenario.push.direction), [np.pi, 0.0])
   np.testing.assert_allclose(np.asarray(scenario.push.magnitude), [50.0, 0.0])
   np.testing.assert_allclose(np.asarray(plant.ldot_noise), [2.0, 2.0, 2.0])
+
+
+def test_gains_file_reaches_the_controller(paper_run, tmp_path):
+  """--gains: a gains.json with the DOB's gain k_d at 0 (no compensation, Eq. 9) lets the DCM
+  stray further than the paper's gains do (same compiled rollout: the gains are traced)."""
+  path = tmp_path / "gains.json"
+  path.write_text(json.dumps({"dob": {"k_d": [0.0, 0.0, 0.0]}, "trigger_margin": 0.02}))
+  _main(["simulate", "--gains", str(path), "--horizon", str(HORIZON), "--out", str(tmp_path)])
+  data, s = _load(tmp_path)
+  _, paper = _load(paper_run[0])
+  assert data["config"]["gains"] == str(path)
+  error = lambda s: np.linalg.norm(s["xi_ref"][:, :2] - s["xi"][:, :2], axis=-1).max()
+  assert error(s) > 1.5 * error(paper)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{not json", "cannot read"),
+    ('{"dob": {"k_dd": [1, 1, 1]}}', "unknown parameter 'dob.k_dd'"),
+    ('{"Q": [1.0, NaN]}', "Q: contains NaN"),
+])
+def test_bad_gains_file_is_a_clear_error(text, message, tmp_path):
+  path = tmp_path / "gains.json"
+  path.write_text(text)
+  with pytest.raises(ValueError, match=message):
+    _main(["simulate", "--gains", str(path), "--out", str(tmp_path)])
