@@ -43,6 +43,8 @@ def test_config_file_overrides_by_name(tmp_path):
     (["plan-step", "--step-min", "0.5", "0", "--step-max", "0.4", "1"], "step_min"),
     (["plan-step", "--foot-width", "0"], "corners"),
     (["plan-step", "--config", "/nonexistent.json"], "cannot read"),
+    (["experiment", "dob", "--gains", "/nonexistent/g.json"], "gains file /nonexistent/g.json"),
+    (["experiment", "step-forward", "--gains", "/nonexistent/g.json"], "gains file"),
 ])
 def test_bad_input_is_a_clear_error(argv, message, tmp_path, capsys):
   assert cli.main(argv + ["--out", str(tmp_path)]) == 2
