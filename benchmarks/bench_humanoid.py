@@ -137,15 +137,16 @@ def main():
   parser.add_argument("--cache-check", action="store_true")
   args = parser.parse_args()
   jax.config.update("jax_enable_x64", False)
-  envs = {impl: humanoid.HumanoidEnv(impl=impl) for impl in args.impls}
-  env = envs[args.impls[0]]
+  env = humanoid.HumanoidEnv()
   steps = int(round(args.horizon / env.dt))
   threads = os.cpu_count() or 1
   rows = []
   for batch in args.batches:
     c_all = mujoco_c(env, steps, batch, threads)
     c_one = mujoco_c(env, steps, batch, 1)
-    for impl, e in envs.items():
+    for impl in args.impls:
+      # MJX-Warp's contact buffer is sized for the batch (envs.humanoid: worlds).
+      e = env if impl == "jax" else humanoid.HumanoidEnv(impl=impl, worlds=batch)
       fn, arg = physics(e, steps, batch)
       first_p, wall_p = timed(fn, arg, repeats=args.repeats)
       fn, arg = full_stack(wholebody.HumanoidPlant(e), args.horizon, batch)

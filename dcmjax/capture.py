@@ -141,10 +141,13 @@ def default_backend() -> str:
   return "jax"
 
 
-def _humanoid_plant(backend: str | None = None):
+def _humanoid_plant(backend: str | None = None, worlds: int | None = None):
+  """`worlds`: MJX-Warp's, the most robots stepped at once (`envs.humanoid`)."""
   from dcmjax import wholebody
   from envs import humanoid
-  return wholebody.HumanoidPlant(humanoid.HumanoidEnv(impl=backend or default_backend()))
+  impl = backend or default_backend()
+  return wholebody.HumanoidPlant(humanoid.HumanoidEnv(
+      impl=impl, worlds=worlds if impl == "warp" else None))
 
 
 def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
@@ -319,21 +322,34 @@ def _scenarios(config: CaptureConfig, flat: dict) -> lip.Scenario:
 
 
 def _chunk_size(config: CaptureConfig, total: int) -> int:
-  """Scenarios per chunk: a quarter of the available memory, at most 2^16 (2^20 on GPU)."""
+  """Scenarios per chunk: a quarter of the memory the rollouts run in (the device's on a
+  GPU, else the host's available memory), at most 2^16 (2^20 on GPU), and the chunks
+  balanced so that the last is not mostly padding."""
   if config.chunk:
     return min(config.chunk, total)
   # bytes of state, buffers and outcome, generously
-  per_scenario = (1 << 20) if config.model == "humanoid" else 64 * 1024
+  per_scenario = (512 << 10) if config.model == "humanoid" else 16 << 10
   available = 8 << 30
-  try:
-    with open("/proc/meminfo") as f:
-      for line in f:
-        if line.startswith("MemAvailable:"):
-          available = int(line.split()[1]) * 1024
-  except OSError:
-    pass
+  stats = None
+  if jax.default_backend() == "gpu":
+    try:
+      stats = jax.local_devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001 — not every backend reports it
+      pass
+  if stats and "bytes_limit" in stats:
+    available = int(stats["bytes_limit"])
+  else:
+    try:
+      with open("/proc/meminfo") as f:
+        for line in f:
+          if line.startswith("MemAvailable:"):
+            available = int(line.split()[1]) * 1024
+    except OSError:
+      pass
   cap = 1 << (20 if jax.default_backend() == "gpu" else 16)
-  return int(max(1, min(total, cap, available // 4 // per_scenario)))
+  size = int(max(1, min(total, cap, available // 4 // per_scenario)))
+  chunks = -(-total // size)
+  return -(-total // chunks)
 
 
 def config_json(config: CaptureConfig) -> str:
@@ -440,11 +456,13 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
     os.replace(tmp, manifest_path)
   size = manifest["chunk"]
   n_chunks = -(-total // size)
+  devices = jax.local_devices()
+  padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
+  if config.backend == "warp":  # its contact buffer sized for a chunk
+    humanoid = _humanoid_plant("warp", worlds=padded)
   plant, params = build(config, humanoid)
   steps = int(round(config.horizon / config.dt))
   done, t0, ran = 0, time.perf_counter(), 0
-  devices = jax.local_devices()
-  padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
   host, hosts = jax.process_index(), jax.process_count()
   for c in range(n_chunks):
     path = os.path.join(chunk_dir, f"chunk_{c:05d}.npz")

@@ -230,6 +230,11 @@ def rollout(plant, params: controller.ControllerParams, scenarios: lip.Scenario,
   batch = scenarios.feet.shape[0]
   if batch == 0:
     raise ValueError("scenarios: the batch is empty")
+  worlds = getattr(getattr(env, "env", None), "worlds", None)
+  if worlds is not None and batch > worlds:
+    raise ValueError(f"scenarios: a batch of {batch} exceeds the MJX-Warp env's worlds "
+                     f"({worlds}), which size its contact buffer; make it with "
+                     f"HumanoidEnv(impl='warp', worlds={batch})")
   _check_finite(scenarios)
   if not horizon > 0:
     raise ValueError(f"horizon: must be > 0, got {horizon}")

@@ -40,7 +40,11 @@ MJX-JAX. The `mjx.Data` keeps the fields the controller reads (positions,
 Jacobian rows `cdof`, `cvel`, `qfrc_bias`), with two differences that
 `full_m` and `_refresh` absorb: Warp stores the mass matrix in MuJoCo's
 sparse layout, and has no `com_vel`, which is computed here by MJX-JAX's
-(it reads only the model's tree, `cdof` and `qvel`).
+(it reads only the model's tree, `cdof` and `qvel`). MJX-Warp allocates one
+contact buffer for every robot stepped together (a vmap's batch is its
+worlds): `worlds` sizes it, at MuJoCo Warp's per-world default times
+`worlds`, and `dcmjax.rollout` refuses a larger batch. A smaller buffer would
+overflow and drop contacts, with only a printed warning.
 """
 
 import copy
@@ -130,18 +134,26 @@ class HumanoidEnv:
   reverse-mode `jax.grad` runs through `step` (`self.model` is then a copy
   with `opt.iterations = 1`; the model passed in is left as it is).
   `impl`: "jax" (MJX-JAX) or "warp" (MJX-Warp: CUDA GPU or CPU, forward only).
+  `worlds`: MJX-Warp only, the most robots stepped together (see the module docstring).
   """
 
   def __init__(self, model: mujoco.MjModel | None = None, spec=humanoid_model.THOR_LITE_SPEC,
-               substeps: int = 2, differentiable: bool = False, impl: str = "jax"):
+               substeps: int = 2, differentiable: bool = False, impl: str = "jax",
+               worlds: int | None = None):
     if impl not in IMPLS:
       raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
     if impl == "warp" and differentiable:
       raise ValueError("impl 'warp' is forward only: differentiable=True needs impl 'jax'")
+    if impl == "jax" and worlds is not None:
+      raise ValueError("worlds: sizes MJX-Warp's contact buffer; impl 'jax' takes none")
+    if impl == "warp":
+      worlds = 1024 if worlds is None else worlds
+      if not (isinstance(worlds, int) and worlds >= 1):
+        raise ValueError(f"worlds: must be an integer ≥ 1, got {worlds!r}")
     # Equal envs share compiled programs (an env is static in jit): the bundled
     # model by name, a model passed in by identity.
     self._key = ("thor_lite" if model is None else id(model), spec, substeps, differentiable,
-                 impl)
+                 impl, worlds)
     self.model = humanoid_model.load_model() if model is None else model
     self.differentiable = differentiable
     if differentiable:
@@ -151,8 +163,10 @@ class HumanoidEnv:
     if substeps < 1:
       raise ValueError(f"substeps: must be ≥ 1, got {substeps}")
     self.substeps = substeps
-    self.impl = impl
+    self.impl, self.worlds = impl, worlds
     self.mjx_model = mjx.put_model(self.model, impl=impl)
+    if impl == "warp":  # MuJoCo Warp's per-world default, for all worlds
+      self._naconmax = worlds * int(mjx.make_data(self.model, impl="warp")._impl.naconmax)
     # com_vel's model: MJX-Warp has no com_vel (see the module docstring).
     self._jax_model = self.mjx_model if impl == "jax" else mjx.put_model(self.model)
     self.mass = float(self.model.body_subtreemass[0])
@@ -189,7 +203,10 @@ class HumanoidEnv:
   def reset(self, key, scenario: lip.Scenario) -> State:
     """The stand keyframe; the scenario gives the pushes (feet and CoM come from the model)."""
     m = self.mjx_model
-    d = mjx.make_data(self.model if self.impl == "warp" else m, impl=self.impl)
+    if self.impl == "warp":
+      d = mjx.make_data(self.model, impl="warp", naconmax=self._naconmax)
+    else:
+      d = mjx.make_data(m)
     d = d.replace(qpos=jnp.asarray(self.stand_qpos, d.qpos.dtype))
     d = mjx.forward(m, d)
     dtype = d.qpos.dtype

@@ -25,7 +25,7 @@ def _c_full_m(model, qpos, qvel):
 @pytest.mark.parametrize("impl", humanoid.IMPLS)
 def test_full_m_is_mujoco_c_mass_matrix(impl):
   """Dense (MJX-JAX) and sparse (MJX-Warp) storage give C's mj_fullM at a bent pose."""
-  env = humanoid.HumanoidEnv(impl=impl)
+  env = humanoid.HumanoidEnv(impl=impl, worlds=1 if impl == "warp" else None)
   qpos = env.stand_qpos.copy()
   qpos[env.idx.qadr] += 0.2 * np.sin(np.arange(12))
   with jax.enable_x64(False):
@@ -49,7 +49,8 @@ def rollouts():
   out = {}
   with jax.enable_x64(False):
     for impl in humanoid.IMPLS:
-      plant = wholebody.HumanoidPlant(humanoid.HumanoidEnv(impl=impl))
+      env = humanoid.HumanoidEnv(impl=impl, worlds=2 if impl == "warp" else None)
+      plant = wholebody.HumanoidPlant(env)
       _, rec = rollout.rollout(plant, controller.default_params(), scen, 0.6, replan=True,
                                record=True)
       out[impl] = jax.tree.map(np.asarray, rec)
@@ -68,11 +69,25 @@ def test_warp_closed_loop_matches_jax(rollouts):
   assert np.abs(jx.com[:, -1, :2] - jx.com[:, 0, :2]).max() > 0.02
 
 
+def test_batch_over_warp_worlds_is_refused():
+  """MJX-Warp's contact buffer holds `worlds` robots: a larger batch would drop contacts."""
+  plant = wholebody.HumanoidPlant(humanoid.HumanoidEnv(impl="warp", worlds=1))
+  scen = jax.tree.map(lambda x: jnp.stack([x, x]),
+                      lip.quiet_stance(push.make_schedule([0.0, 0.0], [0.0, 0.0], [0.1, 0.0],
+                                                          [0.25, 1.0])))
+  with pytest.raises(ValueError, match=r"batch of 2 exceeds the MJX-Warp env's worlds \(1\)"):
+    rollout.rollout(plant, controller.default_params(), scen, 0.1)
+
+
 def test_bad_impl_is_refused():
   with pytest.raises(ValueError, match="impl: must be one of jax, warp"):
     humanoid.HumanoidEnv(impl="cuda")
   with pytest.raises(ValueError, match="forward only"):
     humanoid.HumanoidEnv(impl="warp", differentiable=True)
+  with pytest.raises(ValueError, match="worlds: must be an integer"):
+    humanoid.HumanoidEnv(impl="warp", worlds=0)
+  with pytest.raises(ValueError, match="impl 'jax' takes none"):
+    humanoid.HumanoidEnv(worlds=4)
   with pytest.raises(ValueError, match="backend: only the humanoid"):
     capture.plant_config(capture.CaptureConfig(backend="warp"))
 
