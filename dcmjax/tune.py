@@ -11,13 +11,28 @@ loss curves; `load_gains` reads a gains.json onto a `ControllerParams`.
 The rollout. Each scenario is quiet double stance and one push, drawn from a
 seeded distribution (`PushDistribution`: magnitude, direction, onset,
 duration), run for `horizon` s under the controller of `dcmjax.controller`
-on the reduced-order plant (`envs.lip`). It is `rollout.rollout`'s loop with
-one change that makes it reverse-differentiable: the step QPs of the whole
-batch run under one `lax.cond`, taken at the control steps where some
-scenario asks for a step (a handful of a rollout's hundreds), and a scenario
-takes their result only where it asked (`_simulate`; the outcome equals
-`rollout.rollout`'s). A rollout that falls keeps its last observation, so
-its terms stay finite.
+on a plant: the reduced-order model (`envs.lip`, model "lip") or the MJX
+humanoid under the whole-body controller (`dcmjax.wholebody.HumanoidPlant`,
+model "humanoid"). It is `rollout.rollout`'s loop with one change that makes
+it reverse-differentiable: the step QPs of the whole batch run under one
+`lax.cond`, taken at the control steps where some scenario asks for a step (a
+handful of a rollout's hundreds), and a scenario takes their result only
+where it asked (`_simulate`; the outcome equals `rollout.rollout`'s). With
+replanning (the humanoid's default, `rollout.replans`) the mid-swing
+re-solves run the same way. A rollout that falls is frozen (its plant state
+from then on is the last one before the fall), so its terms stay finite.
+
+The humanoid (`make_problem("humanoid")`): the differentiable MJX
+configuration (`envs.humanoid.HumanoidEnv(differentiable=True)`: one
+constraint-solver iteration per physics step), float32 (its programs run with
+x64 off whatever the caller's setting), and short, truncated horizons
+(`DEFAULTS`: 4 pushes over 0.75 s, which ends about when a recovering step
+lands). On 2 CPU cores one loss evaluation of those defaults with its
+forward-mode gradient (23 tangents) runs in about 2 s and compiles in about
+2.5 minutes; the loss alone compiles in about 1 minute and runs in 0.2 s. The
+truncation is the price: the loss sees a push, the trigger and the first
+step, not whether the robot comes to rest, so `check` judges the result on
+the true closed loop (the model's own solver, a few seconds).
 
 The loss: the mean over the B scenarios of Σ_i w_i J_i, with, per scenario
 over the horizon T (means over its N = T/dt control steps; x-y throughout):
@@ -60,7 +75,18 @@ Search space (`Space`): θ = ln p on the free entries of the flat parameter
 vector, in a box (`BOUNDS`, a factor of 10 either way of the paper's values
 unless listed), so positivity and bounds hold by construction (the box by
 projection). For the reduced-order model the z entries are fixed: its CoM
-height is constant, so they change nothing.
+height is constant, so they change nothing. On the humanoid they are free
+(23 entries): its CoM height moves, and the vertical PI law and DOB reach
+the loss through ω (at the paper's gains on the default loss, ∂L/∂ln k_xi,z
+is about a quarter of ∂L/∂ln k_xi,x).
+
+Checks (`check`, `check_gains_file`): given `ControllerParams` on a plant's
+true closed loop (`rollout.rollout`; the humanoid's non-differentiable
+`HumanoidEnv()` with replanning, 3 s), the capture-map area (the share of
+the `capture_grid` pushes survived), the RMS DCM error and the falls on
+held-out pushes; `run` writes them for the paper's and the tuned gains, on
+its plant and those of `check_on` (`dcmjax tune --check-on`), and `dcmjax
+tune --check GAINS` checks a gains.json without tuning.
 """
 
 import concurrent.futures
@@ -246,6 +272,21 @@ def _step_lengths(feet, step_foot, step_pos):
   return total
 
 
+COLLAPSE = 0.5  # share of the standing CoM height (`robot.height`) below which a robot is
+                #   down: a fall (ours, beside `rollout.Limits`; the humanoid only)
+
+
+def _collapsed(robot, obs):
+  """() bool: the CoM below `COLLAPSE` of the standing height, or the DCM not finite.
+
+  A fall `rollout._check` misses on the humanoid: a robot lying on the ground has
+  its feet about its CoM, so the DCM is not far outside the support polygon;
+  and with the CoM at the floor ω = √(g/z) is NaN while the CoM itself is finite.
+  """
+  xi = dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0])
+  return ~(obs.com[2] > COLLAPSE * robot.height) | ~jnp.all(jnp.isfinite(xi))
+
+
 def _where_any(request, fn, ctrl):
   """`fn(ctrl)` in the rows where `request`, under one `lax.cond` taken only when some
   row asks (the step QPs of the whole batch; the outcome is the per-row one)."""
@@ -287,9 +328,16 @@ def _simulate(problem: Problem, params: controller.ControllerParams):
     # differentiable state. The whole plant state is frozen (rollout._check keeps the
     # observation): the humanoid's physics past a fall, which no term reads, may go
     # non-finite, and its support polygon is the state's.
+    before = mon
     _, mon = jax.vmap(rollout._check, (None, None, 0, 0, 0, 0, 0))(
         robot, rollout.Limits(), *jax.lax.stop_gradient((ctrl, env_state, mon, new_ctrl,
                                                           new_env)))
+    # A collapse is a fall too, from the monitor before the step (whose error and rest
+    # then stay finite).
+    down = jax.vmap(_collapsed, (None, 0))(robot, jax.lax.stop_gradient(new_env.obs)) & ~mon.fell
+    mon = _rows(down, before._replace(
+        fell=jnp.ones_like(before.fell), reason=jnp.full_like(before.reason, rollout.DIVERGED),
+        fall_time=new_env.obs.t), mon)
     new_env = _rows(mon.fell, env_state, new_env)
     alive = ~mon.fell  # the effort and error terms stop at a fall; the fall term goes on
     xi = jax.vmap(dcm.dcm)(obs.com, obs.com_vel, jax.vmap(controller.observed_omega)(obs)[0])
@@ -581,6 +629,12 @@ def load_gains(path: str, params: controller.ControllerParams) -> controller.Con
 # --- the search space -------------------------------------------------------------
 
 EVENT_ONLY = ("trigger_margin",)
+# The humanoid's z entries stay within this factor of the paper's: its short training
+# horizons constrain them weakly (their gradient is a fraction of x-y's, yet Adam's
+# normalised steps move them as fast). With the full box `dcmjax tune --model humanoid`
+# took k_xi,z 7.5 → 51 and the z deadband 20 → 3.8 N, and the held-out RMS DCM error on
+# the true loop rose 12.2 → 19.4 cm (with this box: → 15.3 cm; see the README).
+Z_FACTOR = 2.0
 # (lo, hi) where not a factor of 10 either way of the paper's value.
 BOUNDS = {"dob.k_d": (0.05, 1.5), "trigger_margin": (0.002, 0.1), "dob.cutoff": (0.5, 40.0),
           "Q": (1e-5, 0.1), "R": (1e-3, 100.0), "C": (1e-3, 10.0)}
@@ -634,6 +688,8 @@ def search_space(params0: Gains, model: str = "lip") -> Space:
       if value <= 0:
         raise ValueError(f"params0: {entry}: must be > 0 (tuned in log space), got {value}")
       a, b = BOUNDS.get(name, (value / 10, value * 10))
+      if size == 3 and i == 2:  # z on the humanoid: a factor of Z_FACTOR either way
+        a, b = max(a, value / Z_FACTOR), min(b, value * Z_FACTOR)
       if not a <= value <= b:
         raise ValueError(f"params0: {entry}: {value} lies outside the search box [{a}, {b}]")
       names.append(entry)
@@ -914,9 +970,13 @@ def check(candidates: dict, model: str = "humanoid", *, n: int = CHECK_N, seed: 
   "capture_recovered": the share at rest at the end, "rms_dcm_error_m": √ of the
   mean over the held-out pushes of (1/T)Σ|ξ_r − ξ|² dt (x-y, up to a fall: J_dcm of
   the module docstring, on the rollout's record), "falls", "recovered" (of
-  "scenarios" held-out pushes), "fall_reasons"}}. A hard deadband runs as
+  "scenarios" held-out pushes), "fall_reasons"}}. A fall is `rollout.rollout`'s
+  or a collapse (`_collapsed`: the CoM below `COLLAPSE` of its standing height,
+  read off the record), whichever comes first. A hard deadband runs as
   `HARD_SMOOTHING`. Runs with x64 off for the humanoid.
   """
+  if model not in MODELS:
+    raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
   if not isinstance(candidates, dict) or not candidates:
     raise ValueError("candidates: expected a non-empty dict of name → ControllerParams")
   for name, params in candidates.items():
@@ -932,6 +992,7 @@ def check(candidates: dict, model: str = "humanoid", *, n: int = CHECK_N, seed: 
   heldout, grid = sample_pushes(n, seed, 1), capture_grid()
   with _precision(model):
     plant = check_plant(model) if plant is None else plant
+    height = float(rollout.as_env(plant).robot.height)
     scenarios = scenarios_from_pushes(np.concatenate([heldout, grid]))
     keys = jax.vmap(jax.random.key)(jnp.arange(len(heldout) + len(grid)) + 1000 * int(seed))
     out = {"model": model, "horizon_s": float(horizon),
@@ -945,22 +1006,28 @@ def check(candidates: dict, model: str = "humanoid", *, n: int = CHECK_N, seed: 
       outcome, rec = rollout.rollout(plant, hard(params), scenarios, float(horizon), keys=keys,
                                      max_steps=max_steps, record=True,
                                      replan=rollout.replans(model, None))
+      # A collapse (`_collapsed`, read off the record) is a fall as well.
+      t, xi = np.asarray(rec.t), np.asarray(rec.xi)
+      down = ~(np.asarray(rec.com)[..., 2] > COLLAPSE * height) | ~np.isfinite(xi).all(-1)
+      collapse = np.where(down.any(axis=1), t[np.arange(len(t)), np.argmax(down, axis=1)],
+                          np.inf)
       fall_time = np.asarray(outcome.fall_time)
+      reasons = np.where(collapse < fall_time, -1, np.asarray(outcome.reason))[:n]
+      fall_time = np.minimum(fall_time, collapse)
       survived = ~np.isfinite(fall_time)
-      recovered = np.asarray(outcome.recovered)
+      recovered = np.asarray(outcome.recovered) & survived
       # Up to the fall (the record keeps the observation of a fallen rollout).
-      t = np.asarray(rec.t)
-      error = np.sum((np.asarray(rec.xi_ref) - np.asarray(rec.xi))[..., :2] ** 2, axis=-1)
+      error = np.sum((np.asarray(rec.xi_ref) - xi)[..., :2] ** 2, axis=-1)
       error = np.where(t < fall_time[:, None], error, 0.0)
       j_dcm = error[:n].sum(axis=1) / t.shape[1]
-      reasons = np.asarray(outcome.reason)[:n]
+      label = lambda r: "collapsed" if r < 0 else rollout.REASONS[r]
       out[name] = {
           "capture_area": float(survived[n:].mean()),
           "capture_recovered": float(recovered[n:].mean()),
           "rms_dcm_error_m": float(np.sqrt(np.mean(j_dcm))),
           "falls": int((~survived[:n]).sum()), "recovered": int(recovered[:n].sum()),
           "scenarios": n,
-          "fall_reasons": {rollout.REASONS[r]: int((reasons[~survived[:n]] == r).sum())
+          "fall_reasons": {label(r): int((reasons[~survived[:n]] == r).sum())
                            for r in np.unique(reasons[~survived[:n]])},
           "wall_s": time.perf_counter() - start}
   return out
