@@ -28,8 +28,10 @@ constraint-solver iteration per physics step), float32 (its programs run with
 x64 off whatever the caller's setting), and short, truncated horizons
 (`DEFAULTS`: 4 pushes over 0.75 s, which ends about when a recovering step
 lands). On 2 CPU cores one loss evaluation of those defaults with its
-forward-mode gradient (23 tangents) runs in about 2 s and compiles in about
-2.5 minutes; the loss alone compiles in about 1 minute and runs in 0.2 s. The
+forward-mode gradient (23 tangents) runs in about 2 s and compiles in 1.5 to
+2.5 minutes; the loss alone compiles in about 1 minute and runs in 0.2 s;
+`dcmjax tune --model humanoid` on defaults took 250 s on a cold compilation
+cache and 128 s on a warm one. The
 truncation is the price: the loss sees a push, the trigger and the first
 step, not whether the robot comes to rest, so `check` judges the result on
 the true closed loop (the model's own solver, a few seconds).
