@@ -15,7 +15,7 @@ export PYTHONUNBUFFERED=1
 mkdir -p /tmp/wparts && cp .w$stage/p /tmp/wparts/p$stage
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 map() {  # map(backend, name): the 1e5-rollout humanoid map, timed, and its chunking
-  ( time timeout 150 python3 -m dcmjax capture --config benchmarks/map_humanoid_1e5.json \
+  ( time timeout 110 python3 -m dcmjax capture --config benchmarks/map_humanoid_1e5.json \
       --backend $1 --out /tmp/$2.npz --quiet ) 2>&1 | grep -v "^Module" | tail -6 | tee -a $OUT/$2.txt
   cat /tmp/$2.npz.chunks/manifest.json | tee -a $OUT/$2.txt; cp /tmp/$2.png $OUT/ 2>/dev/null
 }
@@ -24,9 +24,8 @@ case $stage in
   3) cat /tmp/wparts/p1 /tmp/wparts/p2 /tmp/wparts/p3 | md5sum
      cat /tmp/wparts/p1 /tmp/wparts/p2 /tmp/wparts/p3 | xz -d | tar xf - -C /tmp/site || exit 1
      python3 -c "import warp; print('warp', warp.__version__)"
-     timeout 240 python3 benchmarks/bench_humanoid.py --impls warp --batches 1024 8192 32768 \
+     timeout 200 python3 benchmarks/bench_humanoid.py --impls warp --batches 1024 8192 32768 \
        --horizon 1.0 --repeats 1 2>&1 | grep -v "^Module" | tee $OUT/bench_humanoid_warp.txt \
        | grep -c overflow
-     map warp map_humanoid_warp
-     map jax map_humanoid_jax ;;
+     map warp map_humanoid_warp ;;
 esac
