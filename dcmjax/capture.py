@@ -30,7 +30,7 @@ the chunks already there, so an interrupted sweep resumes and gives exactly
 the result of an uninterrupted one.
 
 Devices and hosts: each chunk's scenarios are split over every local device
-(`shard`: a `NamedSharding` over a 1-D mesh, the control code unchanged);
+(`rollout.shard`: a `NamedSharding` over a 1-D mesh, the control code unchanged);
 the result is bit for bit the single-device one (tests/test_sharding.py).
 Launched on several hosts with `dcmjax capture --distributed` (which calls
 `jax.distributed.initialize()`: on SLURM or another cluster JAX detects the
@@ -356,18 +356,6 @@ def config_json(config: CaptureConfig) -> str:
   return json.dumps(dataclasses.asdict(config), sort_keys=True)
 
 
-def shard(tree, devices=None):
-  """`tree`'s leaves split over `devices` (default: every local device) along their
-  leading (scenario) axis, by a `NamedSharding` over a 1-D mesh; on one device, as they
-  are. The scenarios do not interact, so the result is the single-device one."""
-  devices = jax.local_devices() if devices is None else devices
-  if len(devices) == 1:
-    return tree
-  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
-  spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenario"))
-  return jax.device_put(tree, spec)
-
-
 def _wait_for_chunks(chunk_dir, n_chunks, timeout=24 * 3600.0):
   """Several hosts (`jax.distributed`): each writes its own chunks; wait for the others'."""
   paths = [os.path.join(chunk_dir, f"chunk_{c:05d}.npz") for c in range(n_chunks)]
@@ -469,7 +457,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
     if not os.path.exists(path) and c % hosts == host:
       lo, hi = c * size, min((c + 1) * size, total)
       rows = np.minimum(np.arange(lo, lo + padded), total - 1)  # pad the last chunk
-      scen = shard(_scenarios(config, {k: v[rows] for k, v in flat.items()}), devices)
+      scen = rollout.shard(_scenarios(config, {k: v[rows] for k, v in flat.items()}),
+                           devices)
       outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
                                    max_steps=config.max_steps,
                                    replan=rollout.replans(config.model, config.replan))

@@ -158,6 +158,23 @@ def _feedback(ctrl_state, env_state):
   return ctrl_state._replace(tracker=ctrl_state.tracker._replace(commanded=rate))
 
 
+def shard(tree, devices=None):
+  """`tree`'s leaves split over `devices` (default: every local device) along their
+  leading (scenario) axis, by a `NamedSharding` over a 1-D mesh; on one device, as they
+  are. The scenarios do not interact, so a rollout's result is the single-device one.
+  ValueError if the leading axis does not divide among the devices."""
+  devices = jax.local_devices() if devices is None else devices
+  if len(devices) == 1:
+    return tree
+  for leaf in jax.tree.leaves(tree):
+    if np.shape(leaf)[0] % len(devices):
+      raise ValueError(f"shard: a leading axis of {np.shape(leaf)[0]} does not divide among "
+                       f"{len(devices)} devices")
+  mesh = jax.sharding.Mesh(np.array(devices), ("scenario",))
+  spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenario"))
+  return jax.device_put(tree, spec)
+
+
 def as_env(plant):
   """`envs.lip.LipParams` → `envs.lip.LipEnv`; a plant with `robot`, `reset` and `step`
   (`LipEnv`, `dcmjax.wholebody.HumanoidPlant`) as it is."""

@@ -100,6 +100,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -508,6 +509,12 @@ def make_problem(model: str = "lip", scenarios=None, *, n: int | None = None, se
     scenarios = jax.tree.map(
         lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating)
         else jnp.asarray(x), scenarios)
+    # The scenario axis over every local device (issue 7), where it divides among them.
+    if batch % jax.local_device_count() == 0:
+      scenarios, keys = rollout.shard((scenarios, keys))
+    else:
+      warnings.warn(f"tune: {batch} scenarios do not divide among "
+                    f"{jax.local_device_count()} devices; they run on one")
     return Problem(env, controller.default_params(dtype), scenarios, keys,
                    Weights(*map(float, weights)), LossConfig(*map(float, config)),
                    jnp.asarray(smoothing, dtype), steps, int(max_steps), bool(remat),
