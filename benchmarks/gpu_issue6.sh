@@ -4,6 +4,7 @@
 # call's 64 MiB, so it travels as an xz tarball of its files in three parts
 # (.w1, .w2, .w3, ignored), which the calls stash in /tmp and the third joins.
 #   stage 1: carry .whl .w1   stage 2: carry .w2   stage 3: carry .w3
+#   stage jax: carry .whl (the MJX-JAX map alone)
 # (The first session's stage 1 ran bench_humanoid.py --impls jax --batches 1024 8192
 # 32768 --horizon 1.0 --repeats 2; see RESULTS.md.)
 set -uo pipefail
@@ -12,7 +13,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl 2>/dev/null || test -d /tmp/site/mujoco || exit 1
 export PYTHONPATH=/tmp/site:.:benchmarks JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 export PYTHONUNBUFFERED=1
-mkdir -p /tmp/wparts && cp .w$stage/p /tmp/wparts/p$stage
+mkdir -p /tmp/wparts && { test ! -f .w$stage/p || cp .w$stage/p /tmp/wparts/p$stage; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 map() {  # map(backend, name): the 1e5-rollout humanoid map, timed, and its chunking
   ( time timeout 110 python3 -m dcmjax capture --config benchmarks/map_humanoid_1e5.json \
@@ -21,6 +22,7 @@ map() {  # map(backend, name): the 1e5-rollout humanoid map, timed, and its chun
 }
 case $stage in
   1|2) ;;
+  jax) map jax map_humanoid_jax ;;  # carry .whl: the MJX-JAX map alone
   3) cat /tmp/wparts/p1 /tmp/wparts/p2 /tmp/wparts/p3 | md5sum
      cat /tmp/wparts/p1 /tmp/wparts/p2 /tmp/wparts/p3 | xz -d | tar xf - -C /tmp/site || exit 1
      python3 -c "import warp; print('warp', warp.__version__)"
