@@ -17,6 +17,7 @@ solver) compile once each (about 1, 2 and 1.5 minutes on 2 CPU cores, cold).
 import json
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -117,6 +118,20 @@ def test_no_nan_where_a_rollout_falls(standing):
   assert float(terms.fall[0]) > 1e3 * float(terms.fall[1])
 
 
+@pytest.fixture
+def no_cache_writes():
+  """No writes to JAX's persistent compilation cache during one test (nothing compiles
+  for 1e9 s). In the full suite (CI, cold cache) XLA:CPU crashed twice (a segfault,
+  then an abort) serialising the check's humanoid rollout for the cache, inside
+  `executable.serialize()`; this file alone passes with writes on. A workaround, not
+  a fix: the cause is not found."""
+  before = jax.config.jax_persistent_cache_min_compile_time_secs
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
+  yield
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
+@pytest.mark.usefixtures("no_cache_writes")
 def test_run_writes_gains_results_and_the_check(tmp_path, standing):
   out = str(tmp_path / "tune")
   # x64 is on (conftest): the humanoid's parts run in float32 all the same.
