@@ -10,7 +10,7 @@ import pytest
 from dcmjax import capture, controller, rollout, wholebody
 from envs import humanoid, lip, push
 
-pytest.importorskip("warp", reason="warp-lang is in the test extra")
+pytest.importorskip("warp", reason="needs warp-lang: pip install \".[test,warp]\"")
 
 
 def _c_full_m(model, qpos, qvel):
