@@ -129,8 +129,9 @@ def _values(name, values):
   return values
 
 
-# The faster MJX implementation of the full stack on one GPU (benchmarks/RESULTS.md, issue 6).
-GPU_BACKEND = "jax"
+# The faster MJX implementation of the full stack on one GPU (benchmarks/RESULTS.md, issue 6:
+# on an H100, MJX-Warp 1.8e6 env-steps/s at batch 32 768 against MJX-JAX's 1.08e6).
+GPU_BACKEND = "warp"
 
 
 def default_backend() -> str:

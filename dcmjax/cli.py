@@ -123,7 +123,8 @@ def build_parser():
   p.add_argument("--chunk", type=int, help="scenarios per chunk (default: from memory)")
   p.add_argument("--backend", choices=("jax", "warp"),
                  help="the humanoid's physics: jax (MJX-JAX) or warp (MJX-Warp, needs "
-                 "warp-lang); default: jax on a CPU, the faster one on a GPU")
+                 "warp-lang); default: warp on a GPU where warp-lang is installed (the faster there), "
+                 "else jax")
   p.add_argument("--gains", metavar="FILE", help="a gains.json from `dcmjax tune`: its values "
                  "replace the gains, dob, Q, R, C and trigger_margin keys")
   p.add_argument("--config", help="JSON file overriding any CaptureConfig key by name")

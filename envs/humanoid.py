@@ -127,6 +127,18 @@ def _contact(d: mjx.Data, corner_sites):
 IMPLS = ("jax", "warp")
 
 
+def _quiet_iteration_limits(mjx_model):
+  """MJX-Warp's model without its per-step warnings that the constraint solver or its
+  line search reached the model's iteration limit (tens of thousands of lines a sweep):
+  MJX-JAX runs the same fixed iterations silently. Overflows, which drop contacts or
+  constraints, still warn."""
+  import mujoco.mjx.third_party.mujoco_warp as mjw
+  limits = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+  impl = mjx_model.opt._impl
+  return mjx_model.replace(opt=mjx_model.opt.replace(
+      _impl=impl.replace(warn_overflow=int(impl.warn_overflow) & ~limits)))
+
+
 class HumanoidEnv:
   """See the module docstring. `substeps` physics steps per control step.
 
@@ -167,6 +179,7 @@ class HumanoidEnv:
     self.mjx_model = mjx.put_model(self.model, impl=impl)
     if impl == "warp":  # MuJoCo Warp's per-world default, for all worlds
       self._naconmax = worlds * int(mjx.make_data(self.model, impl="warp")._impl.naconmax)
+      self.mjx_model = _quiet_iteration_limits(self.mjx_model)
     # com_vel's model: MJX-Warp has no com_vel (see the module docstring).
     self._jax_model = self.mjx_model if impl == "jax" else mjx.put_model(self.model)
     self.mass = float(self.model.body_subtreemass[0])
