@@ -418,6 +418,16 @@ def _derivatives(problem: Problem, gains: Gains, directions):
   return value, slopes, *aux
 
 
+def _terms(problem: Problem, gains, free):
+  """(Terms, Outcome) of `gains`, from the cheaper program to have: the forward loss
+  (`evaluate`) on the reduced-order model, where it compiles in seconds; on the
+  humanoid, where a second program would compile for minutes, that of
+  `loss_and_grad(problem, ·, free)`, the gradient discarded."""
+  if problem.model == "lip":
+    return evaluate(problem, gains)
+  return loss_and_grad(problem, gains, free)[2:]
+
+
 def loss_and_grad(problem: Problem, gains, free=None):
   """(loss, ∂loss/∂gains as a `Gains`, Terms, Outcome) by forward mode, over the entries of
   the flat parameter vector where `free` ((P,) bool; default all), zero elsewhere.
@@ -717,12 +727,14 @@ class History(NamedTuple):
   best: np.ndarray      # the lowest loss so far
   wall_s: np.ndarray    # s since the optimiser started (compile included)
   terms: np.ndarray | None = None  # (E, 5) the mean of each `Terms` term (`fit` only)
+  gradient: np.ndarray | None = None  # (E,) bool: the loss and its gradient (`fit` only)
 
 
-def _history(losses, walls, batch, terms=None) -> History:
+def _history(losses, walls, batch, terms=None, gradient=None) -> History:
   losses = np.asarray(losses, float)
   return History(batch * np.arange(1, len(losses) + 1), losses, np.minimum.accumulate(losses),
-                 np.asarray(walls, float), None if terms is None else np.asarray(terms, float))
+                 np.asarray(walls, float), None if terms is None else np.asarray(terms, float),
+                 None if gradient is None else np.asarray(gradient, bool))
 
 
 class _Progress:
@@ -774,19 +786,26 @@ def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float 
   rows, best = [], (np.inf, theta)
   bar = _Progress("gradient", steps, progress)
 
-  def evaluate_at(theta):
+  def evaluate_at(theta, gradient=True):
     nonlocal best
-    value, grad, parts, _ = loss_and_grad(problem, space.params(theta), space.free)
+    if gradient:
+      value, grad, parts, _ = loss_and_grad(problem, space.params(theta), space.free)
+    else:  # the search's points: the loss alone
+      parts, _ = _terms(problem, space.params(theta), space.free)
+      value = total(problem.weights, parts)
     value = float(value)
-    rows.append((value, time.perf_counter() - bar.start, [float(jnp.mean(t)) for t in parts]))
+    rows.append((value, time.perf_counter() - bar.start, [float(jnp.mean(t)) for t in parts],
+                 gradient))
     if value < best[0]:
       best = (value, theta)
-    return value, np.asarray(ravel_pytree(grad)[0], float)[space.free] * np.exp(theta)
+    if gradient:
+      return value, np.asarray(ravel_pytree(grad)[0], float)[space.free] * np.exp(theta)
+    return value
 
   for j in np.flatnonzero(space.event_only) if scan else ():
     grid = [theta] + [space.clip(np.where(np.arange(theta.size) == j, x, theta))
                       for x in np.linspace(space.lo[j], space.hi[j], scan)]
-    values = [evaluate_at(t)[0] for t in grid]
+    values = [evaluate_at(t, gradient=False) for t in grid]
     theta = grid[int(np.argmin(values))]
   for k in range(steps):
     value, grad = evaluate_at(theta)
@@ -794,7 +813,7 @@ def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float 
       for j in np.flatnonzero(space.event_only):
         trials = [space.clip(theta + sign * delta[j] * (np.arange(theta.size) == j))
                   for sign in (1.0, -1.0)]
-        values = [evaluate_at(t)[0] for t in trials]
+        values = [evaluate_at(t, gradient=False) for t in trials]
         if min(values) < value:
           theta, value = trials[int(np.argmin(values))], min(values)
         else:
@@ -802,8 +821,8 @@ def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float 
     bar(k + 1, best[0])
     updates, state = opt.update(np.where(np.isfinite(grad), grad, 0.0), state, theta)
     theta = space.clip(optax.apply_updates(theta, updates))
-  losses, walls, terms = zip(*rows)
-  return space.params(best[1]), _history(losses, walls, problem.size, terms)
+  losses, walls, terms, gradient = zip(*rows)
+  return space.params(best[1]), _history(losses, walls, problem.size, terms, gradient)
 
 
 def random_search(f, lo, hi, theta0, evaluations: int, seed: int = 0, progress=False):
@@ -906,46 +925,10 @@ CAPTURE_DIRECTIONS = 8                       # over 360°
 CAPTURE_MAGNITUDES = (60.0, 120.0, 180.0, 240.0, 300.0, 360.0)  # N, 0.25 s from 0.1 s
 
 
-def _report(weights: Weights, terms: Terms, outcome) -> dict:
-  """Held-out numbers: RMS DCM error (m, over the scenarios and the horizon), falls,
-  recoveries, the loss and its terms."""
-  return {"rms_dcm_error_m": float(np.sqrt(np.mean(np.asarray(terms.dcm)))),
-          "falls": int(np.isfinite(np.asarray(outcome.fall_time)).sum()),
-          "recovered": int(np.asarray(outcome.recovered).sum()),
-          "scenarios": int(np.size(outcome.recovered)),
-          "loss": float(total(weights, terms)),
-          "terms": {name: float(jnp.mean(t)) for name, t in zip(Terms._fields, terms)}}
-
-
-def metrics(problem: Problem, params: controller.ControllerParams) -> dict:
-  """`_report` of whole `ControllerParams` (e.g. the paper's, hard deadband)."""
-  return _report(problem.weights, *simulate(problem, params))
-
-
 def capture_grid() -> np.ndarray:
   """(n, 4) pushes: `CAPTURE_DIRECTIONS` × `CAPTURE_MAGNITUDES`, 0.25 s from 0.1 s."""
   directions = np.arange(CAPTURE_DIRECTIONS) * 360.0 / CAPTURE_DIRECTIONS
   return np.array([(m, d, 0.1, 0.25) for m in CAPTURE_MAGNITUDES for d in directions])
-
-
-def capture_fraction(problem: Problem, outcome_of) -> dict:
-  """The capture map's area as the share of the `capture_grid` pushes survived (no fall
-  within the horizon) and recovered; `outcome_of(problem)` runs a batch of the problem's
-  size (so one compiled program serves every chunk)."""
-  grid = capture_grid()
-  count, size = len(grid), problem.size
-  padded = np.concatenate([grid, np.tile(grid[:1], (-count % size, 1))])
-  survived, recovered = [], []
-  for i in range(0, len(padded), size):
-    chunk = dataclasses.replace(
-        problem, scenarios=scenarios_from_pushes(padded[i:i + size], problem.dtype))
-    outcome = outcome_of(chunk)
-    survived.append(~np.isfinite(np.asarray(outcome.fall_time)))
-    recovered.append(np.asarray(outcome.recovered))
-  survived, recovered = np.concatenate(survived)[:count], np.concatenate(recovered)[:count]
-  return {"survived": float(survived.mean()), "recovered": float(recovered.mean()),
-          "pushes": count, "directions": CAPTURE_DIRECTIONS,
-          "magnitudes_N": list(CAPTURE_MAGNITUDES), "onset_s": 0.1, "duration_s": 0.25}
 
 
 # --- checks on the true closed loop ------------------------------------------------
@@ -1098,17 +1081,6 @@ def _first_reaching(hist: History, target: float):
   return int(hist.rollouts[hit[0]]) if hit.size else None
 
 
-def _paper_side(heldout: Problem) -> dict:
-  """The paper's controller (hard deadband) on the held-out pushes and the capture grid,
-  and the time of one forward batch (compiled)."""
-  out = {"heldout": metrics(heldout, heldout.base),
-         "capture": capture_fraction(heldout, lambda p: simulate(p, p.base)[1])}
-  start = time.perf_counter()
-  jax.block_until_ready(simulate(heldout, heldout.base))
-  out["forward_batch_s"] = time.perf_counter() - start
-  return out
-
-
 def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 0,
         baselines: bool = False, evaluations: int | None = None, n: int | None = None,
         horizon: float | None = None, learning_rate: float = 0.1, progress: bool = True,
@@ -1130,9 +1102,7 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
                loop (`check`: `check_n` held-out pushes and the capture grid over
                `check_horizon[plant]` s, default `CHECK_HORIZON`): capture-map area,
                RMS DCM error, falls. "heldout" and "capture" (paper, tuned): the
-               reduced-order model's on the loss's loop over the loss's n held-out
-               pushes and horizon (hard deadband for the paper); the humanoid's are
-               its check's (the loss's short horizon shows few falls).
+               model's own check.
   Returns the result.json dict.
   """
   start = time.perf_counter()
@@ -1150,42 +1120,41 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
   n, horizon = train.size, train.steps * float(train.env.robot.dt)
   params0 = from_controller(train.base)
   space = search_space(params0, model)
-  # The reduced-order model's paper side needs no tuning: it runs (and compiles)
-  # beside the fit. The checks run after it: on 2 CPU cores two humanoid programs
-  # compiled at once take longer than one after the other.
+  paper = controller.default_params()
+  # The reduced-order model's check of the paper's gains needs no tuning: it runs (and
+  # compiles) beside the fit. The humanoid's checks run after it: on 2 CPU cores two
+  # humanoid programs compiled at once take longer than one after the other.
   with concurrent.futures.ThreadPoolExecutor(1) as pool:
-    paper = pool.submit(_paper_side, heldout) if model == "lip" else None
+    early = pool.submit(check, {"paper": paper}, model, **check_options(model)) \
+        if model == "lip" else None
     tuned, hist = fit(train, params0, steps, learning_rate, space, progress=progress)
     fit_s = time.perf_counter() - start
     os.makedirs(out_dir, exist_ok=True)
     gains = gains_dict(tuned, float(train.smoothing))
     with open(os.path.join(out_dir, "gains.json"), "w") as f:
       json.dump(gains, f, indent=1)
-    # Held out, with the fit's program (forward mode; the derivatives are unused).
-    initial = loss_and_grad(heldout, params0, space.free)
-    final = loss_and_grad(heldout, tuned, space.free)
-    if model == "lip":
-      capture = capture_fraction(heldout, lambda p: loss_and_grad(p, tuned, space.free)[3])
-      paper = paper.result()
-  candidates = {"paper": controller.default_params(),
-                "tuned": to_controller(train.base, tuned, train.smoothing)}
-  checks = {}
-  for m in plants:
-    t = time.perf_counter()
-    checks[m] = check(candidates, m, **check_options(m))
-    checks[m]["check_s"] = time.perf_counter() - t
-  if model != "lip":
-    own = checks[model]
-    paper = {"heldout": own["paper"],
-             "capture": {"survived": own["paper"]["capture_area"],
-                         "recovered": own["paper"]["capture_recovered"], **own["capture_grid"]}}
-    capture = {"survived": own["tuned"]["capture_area"],
-               "recovered": own["tuned"]["capture_recovered"], **own["capture_grid"]}
+    # Held out, with the search's program (compiled by the fit).
+    initial, final = (_terms(heldout, p, space.free) for p in (params0, tuned))
+    candidates = {"paper": paper, "tuned": to_controller(train.base, tuned, train.smoothing)}
+    checks = {}
+    for m in plants:
+      t = time.perf_counter()
+      if m == model and early is not None:
+        checks[m] = {**early.result(), **check({"tuned": candidates["tuned"]}, m,
+                                               **check_options(m))}
+      else:
+        checks[m] = check(candidates, m, **check_options(m))
+      checks[m]["check_s"] = time.perf_counter() - t
+  own = checks[model]
+  capture = {name: {"survived": own[name]["capture_area"],
+                    "recovered": own[name]["capture_recovered"], **own["capture_grid"]}
+             for name in candidates}
   terms = lambda row: dict(zip(Terms._fields, map(float, row)))
   result = {
       "model": model, "seed": seed, "steps": steps, "learning_rate": learning_rate,
       "train_initial": float(hist.loss[0]), "train_final": float(hist.best[-1]),
-      "heldout_initial": float(initial[0]), "heldout_final": float(final[0]),
+      "heldout_initial": float(total(heldout.weights, initial[0])),
+      "heldout_final": float(total(heldout.weights, final[0])),
       "rollouts": int(hist.rollouts[-1]),
       "rollout_counting": "every loss evaluation is one batch of B rollouts: a gradient "
                           "step's is run once, in forward mode, carrying the D parameter "
@@ -1199,12 +1168,10 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
       "deadband_smoothing_N": float(train.smoothing),
       "terms": {"train_initial": terms(hist.terms[0]),
                 "train_final": terms(hist.terms[int(np.argmin(hist.loss))]),
-                "heldout_initial": _report(heldout.weights, *initial[2:])["terms"],
-                "heldout_final": _report(heldout.weights, *final[2:])["terms"]},
-      "heldout": {"paper": paper["heldout"],
-                  "tuned": _report(heldout.weights, *final[2:]) if model == "lip"
-                  else checks[model]["tuned"]},
-      "capture": {"paper": paper["capture"], "tuned": capture},
+                "heldout_initial": terms(map(jnp.mean, initial[0])),
+                "heldout_final": terms(map(jnp.mean, final[0]))},
+      "heldout": {name: own[name] for name in candidates},
+      "capture": capture,
       "check": checks,
       "search_space": list(space.names),
       "history": {"rollouts": hist.rollouts.tolist(), "loss": hist.loss.tolist()},
@@ -1242,15 +1209,19 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
     result["baselines"] = compare
     _plot_curves(curves, os.path.join(out_dir, "compare.png"),
                  f"{model}: gradient vs zeroth-order, same rollout budget", target=target)
-  step_s = float(np.diff(hist.wall_s).mean()) if len(hist.wall_s) > 1 else None
-  forward_s = paper.get("forward_batch_s")  # the reduced-order model's only
+  # Each kind of evaluation's mean time, its first (which compiles) left out; the
+  # humanoid's search points run the gradient's program (`_terms`).
+  spent = np.diff(hist.wall_s, prepend=0.0)
+  step_s, forward_s = (float(np.mean(spent[rows][1:])) if rows.sum() > 1 else None
+                       for rows in (hist.gradient, ~hist.gradient))
+  forward_s = forward_s if model == "lip" else None
   result["timing"] = {
       "fit_s": fit_s, "first_evaluation_s (compile included)": float(hist.wall_s[0]),
       "evaluation_s (loss and forward-mode gradient of B rollouts)": step_s,
       "forward_batch_s (loss of B rollouts, no gradient)": forward_s,
       "gradient_cost_in_forward_batches": None if step_s is None or forward_s is None else
       step_s / forward_s,
-      "check_s (paper and tuned, compile included)": {m: checks[m]["check_s"] for m in plants}}
+      "check_s (after the fit, compile included)": {m: checks[m]["check_s"] for m in plants}}
   result["wall_s"] = time.perf_counter() - start
   with open(os.path.join(out_dir, "result.json"), "w") as f:
     json.dump(result, f, indent=1, allow_nan=False)

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -193,3 +194,16 @@ def test_humanoid_map_rejects_keys_its_model_fixes(override, key, tmp_path):
   config = capture.CaptureConfig(model="humanoid", **override)
   with pytest.raises(ValueError, match=key):
     capture.run(config, str(tmp_path / "x.npz"), progress=False)
+
+
+def test_default_backend_follows_the_device_and_warp(monkeypatch):
+  """MJX-JAX on a CPU; on a GPU, MJX-Warp (measured faster, issue 6) where warp-lang is
+  installed, else MJX-JAX."""
+  assert jax.default_backend() == "cpu" and capture.default_backend() == "jax"
+  monkeypatch.setattr(capture.jax, "default_backend", lambda: "gpu")
+  with monkeypatch.context() as m:
+    m.setattr(capture.importlib.util, "find_spec", lambda name: object())
+    assert capture.default_backend() == capture.GPU_BACKEND == "warp"
+  with monkeypatch.context() as m:
+    m.setattr(capture.importlib.util, "find_spec", lambda name: None)
+    assert capture.default_backend() == "jax"

@@ -90,7 +90,3 @@ def test_bad_impl_is_refused():
     humanoid.HumanoidEnv(worlds=4)
   with pytest.raises(ValueError, match="backend: only the humanoid"):
     capture.plant_config(capture.CaptureConfig(backend="warp"))
-
-
-def test_default_backend_is_jax_on_cpu():
-  assert jax.default_backend() == "cpu" and capture.default_backend() == "jax"
