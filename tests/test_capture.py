@@ -192,7 +192,9 @@ def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_p
     ({"space": "dcm"}, "space"), ({"omega": 4.0}, "omega"), ({"dt": 0.01}, "dt")])
 def test_humanoid_map_rejects_keys_its_model_fixes(override, key, tmp_path):
   config = capture.CaptureConfig(model="humanoid", **override)
-  with pytest.raises(ValueError, match=key):
+  # x64 off, as the humanoid runs: the model's keys are read off an (eager) MJX reset,
+  # whose ops then are the ones the map test above compiled.
+  with pytest.raises(ValueError, match=key), jax.enable_x64(False):
     capture.run(config, str(tmp_path / "x.npz"), progress=False)
 
 
