@@ -790,7 +790,7 @@ def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float 
     nonlocal best
     if gradient:
       value, grad, parts, _ = loss_and_grad(problem, space.params(theta), space.free)
-    else:  # the search's points: the loss alone
+    else:  # the search's points need the loss alone (`_terms`: its cheaper program)
       parts, _ = _terms(problem, space.params(theta), space.free)
       value = total(problem.weights, parts)
     value = float(value)
