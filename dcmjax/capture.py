@@ -41,7 +41,6 @@ folder, and each host assembles the map once every chunk is there.
 
 import dataclasses
 import hashlib
-import importlib.util
 import json
 import math
 import os
@@ -52,52 +51,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcmjax import capturability, controller, dcm, polygon, rollout, tracking, trajectory
-from envs import lip, push as push_lib
+import envs
+from dcmjax import capturability, dcm, polygon, rollout
+from dcmjax import config as config_lib
+from dcmjax.types import Scenario, quiet_stance
+from envs import push as push_lib
 
 SPACES = ("push", "dcm")
-MODELS = ("lip", "humanoid")
-# The plant's keys, which for the humanoid come from its model (`plant_config`).
-PLANT_KEYS = ("omega", "mass", "stance", "corners", "other_foot_corners", "cmp_offset_max",
-              "ldot_noise", "dt")
-
-
-def _foot(x, y):
-  return tuple(map(tuple, polygon.rectangle((x, y), 0.2, 0.1).tolist()))
+# The plant's keys: None takes the plant's own (the humanoid's come from its model); the
+# .npz's config records the values that ran. Each maps to a key of the plant's config
+# (`envs.make`): a plant without it takes none.
+PLANT_KEYS = {"omega": "height", "mass": "mass", "stance": "foot", "corners": "foot",
+              "other_foot_corners": "foot", "cmp_offset_max": "cmp_offset_max",
+              "ldot_noise": "ldot_noise", "dt": "dt", "backend": "impl"}
 
 
 @dataclasses.dataclass
-class CaptureConfig:
-  """A sweep. Keys are the .npz `config` keys; `--config FILE.json` overrides them."""
+class CaptureConfig(config_lib.ControllerConfig):
+  """A sweep. Keys are the .npz `config` keys; `--config FILE.json` overrides them; the
+  controller's keys are `config.ControllerConfig`'s."""
   model: str = "lip"
   space: str = "push"
-  # The plant and its feet (world frame, m): the right foot is the stance foot.
-  omega: float = math.sqrt(dcm.GRAVITY / 0.94)  # 1/s; sets the CoM height g/ω²
-  mass: float = 59.0                            # kg
-  stance: tuple = (0.0, -0.076)
-  corners: tuple = _foot(0.0, -0.076)
-  other_foot_corners: tuple = _foot(0.0, 0.076)
-  cmp_offset_max: tuple = (0.05, 0.05)
-  ldot_noise: float = 0.0                       # N
-  # The controller.
-  swing_time: float = 0.5
-  double_support: float = 0.5
-  final_double_support: float = 1.0
-  step_min: tuple = (-0.5, 0.12)
-  step_max: tuple = (0.7, 0.6)
-  Q: tuple = (0.001, 0.001)
-  R: tuple = (5.0, 0.3)
-  C: tuple = (0.1, 0.1)
-  trigger_margin: float = 0.015                 # m
-  plan_margin: float = 0.005                    # m, CMP box headroom left by the QP
-  preview: float = 0.0                          # share of the DOB estimate the QP previews
-  gains: dict = dataclasses.field(default_factory=lambda: {
-      "k_xi": [2.0, 2.0, 7.5], "k_int": [0.75, 0.75, 0.75], "integral_limit": [0.1, 0.1, 0.1]})
-  dob: dict = dataclasses.field(default_factory=lambda: {
-      "cutoff": 5.0, "deadband": [3.0, 5.0, 20.0], "k_d": [1.0, 1.0, 0.7]})
-  max_steps: int = 2
+  # The plant and its feet (world frame, m): the right foot is the stance foot. None: the
+  # plant's (`PLANT_KEYS`).
+  omega: float | None = None          # 1/s; sets the CoM height g/ω²
+  mass: float | None = None           # kg
+  stance: tuple | None = None         # the stance (right) foot's reference point
+  corners: tuple | None = None        # its corners, CCW
+  other_foot_corners: tuple | None = None
+  cmp_offset_max: tuple | None = None  # m, per axis
+  ldot_noise: float | None = None     # N
+  dt: float | None = None             # s
+  backend: str | None = None          # the humanoid's physics: "jax" (MJX-JAX) or "warp"
+                                      #   (MJX-Warp); None: MJX-Warp on a GPU with warp-lang
   # The rollout.
-  dt: float = 0.005                             # s
   horizon: float = 5.0                          # s
   # The grid.
   directions: int = 72                          # over [−π, π)
@@ -106,10 +93,6 @@ class CaptureConfig:
   onset: tuple = (0.1,)                         # s [push]
   offset: tuple = (0.0, 0.4, 41)                # m: min, max, count [dcm]
   chunk: int = 0                                # scenarios per chunk; 0: from memory
-  replan: bool | None = None                    # re-solve the footstep during the swing;
-                                                #   None: on for the humanoid only
-  backend: str | None = None                    # the humanoid's physics: "jax" (MJX-JAX) or
-                                                #   "warp" (MJX-Warp); None: default_backend()
 
   VARIABLE_LENGTH = ("corners", "other_foot_corners", "duration", "onset")
 
@@ -129,71 +112,78 @@ def _values(name, values):
   return values
 
 
-# The faster MJX implementation of the full stack on one GPU (benchmarks/RESULTS.md, issue 6:
-# on an H100, MJX-Warp 1.8e6 env-steps/s at batch 32 768 against MJX-JAX's 1.08e6).
-GPU_BACKEND = "warp"
+def _plant_options(config: CaptureConfig) -> dict:
+  """The plant config (`envs.make`) of the plant keys the config sets; ValueError naming
+  a key the plant has no setting for."""
+  known = envs.default_config(config.model)
+  options = {}
+  for key, target in PLANT_KEYS.items():
+    if getattr(config, key) is None:
+      continue
+    if target not in known:
+      raise ValueError(f"{key}: the {config.model} plant takes none (its comes from its "
+                       f"model); leave it out or null")
+  if config.omega is not None:
+    omega = float(config.omega)
+    if not (math.isfinite(omega) and omega > 0):
+      raise ValueError(f"omega: must be a finite number > 0, got {config.omega!r}")
+    options["height"] = dcm.GRAVITY / omega**2
+  if config.corners is not None or config.stance is not None:
+    if config.corners is None or config.stance is None:
+      raise ValueError("corners: give corners and stance together")
+    corners = np.asarray(config.corners, float)
+    polygon.check_polygon("corners", corners)
+    stance = np.asarray(config.stance, float)
+    if stance.shape != (2,) or polygon.signed_distance(jnp.asarray(stance),
+                                                       jnp.asarray(corners)) > 0:
+      raise ValueError("stance: expected (x, y) inside corners")
+    options["foot"] = corners - stance
+  for key in ("mass", "cmp_offset_max", "ldot_noise", "dt"):
+    if getattr(config, key) is not None:
+      options[PLANT_KEYS[key]] = getattr(config, key)
+  if config.backend is not None:
+    options["impl"] = config.backend
+  return options
 
 
-def default_backend() -> str:
-  """The humanoid's physics when the config names none: MJX-JAX on a CPU, `GPU_BACKEND`
-  on a GPU (MJX-JAX there too when warp-lang is not installed)."""
-  if jax.default_backend() == "gpu" and importlib.util.find_spec("warp") is not None:
-    return GPU_BACKEND
-  return "jax"
-
-
-def _humanoid_plant(backend: str | None = None, worlds: int | None = None):
-  """`worlds`: MJX-Warp's, the most robots stepped at once (`envs.humanoid`)."""
-  from dcmjax import wholebody
-  from envs import humanoid
-  impl = backend or default_backend()
-  return wholebody.HumanoidPlant(humanoid.HumanoidEnv(
-      impl=impl, worlds=worlds if impl == "warp" else None))
-
-
-def plant_config(config: CaptureConfig, plant=None) -> CaptureConfig:
-  """The config with the plant's keys (`PLANT_KEYS`) of its model.
-
-  The reduced-order model takes them as given. The humanoid's are its MJCF's:
-  ω from the CoM height at stand, its mass, its feet where they stand, no CMP
-  box, its control period; a key set to anything else is an error.
-  """
-  if config.model != "humanoid":
-    if config.backend is not None:
-      raise ValueError(f"backend: only the humanoid has an MJX backend; model "
-                       f"{config.model!r} takes none, got {config.backend!r}")
-    return config
-  plant = _humanoid_plant(config.backend) if plant is None else plant
-  robot, env = plant.robot, plant.env
-  feet = env.reset(jax.random.key(0), lip.quiet_stance(push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet
-  feet = np.round(np.asarray(feet, float), 6)
+def resolve(config: CaptureConfig, max_batch: int | None = None):
+  """(the config with every plant key the plant's value, the plant); ValueError naming a
+  bad key. `max_batch`: the most robots a chunk steps together, for a plant that sizes
+  buffers by it (MJX-Warp's contacts)."""
+  if config.model not in envs.NAMES:
+    raise ValueError(f"model: {config.model!r} is not one of {', '.join(envs.NAMES)}")
+  options = _plant_options(config)
+  if max_batch is not None and "max_batch" in envs.default_config(config.model):
+    options["max_batch"] = max_batch
+  plant = envs.make(config.model, **options)
+  robot = plant.robot
+  with plant.scope():
+    feet = np.asarray(plant.reset(jax.random.key(0), quiet_stance(
+        push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet, float)
   foot = np.asarray(robot.foot, float)
-  model = dict(omega=float(robot.omega), mass=float(robot.mass), stance=tuple(feet[0]),
-               corners=tuple(map(tuple, foot + feet[0])),
-               other_foot_corners=tuple(map(tuple, foot + feet[1])),
-               cmp_offset_max=(0.0, 0.0), ldot_noise=0.0, dt=float(robot.dt))
-  default = CaptureConfig()
-  for key, value in model.items():
-    given = getattr(config, key)
-    same = lambda a, b: np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
-    if not (same(given, value) or (np.shape(given) == np.shape(getattr(default, key))
-                                   and same(given, getattr(default, key)))):
-      raise ValueError(f"{key}: the humanoid's comes from its model ({value}); got {given}")
-  return dataclasses.replace(config, backend=env.impl, **model)
+  stance = np.asarray(config.stance, float) if config.stance is not None else feet[0]
+  other = (np.asarray(config.other_foot_corners, float) if config.other_foot_corners
+           is not None else foot + feet[1])
+  plain = lambda x: tuple(np.round(np.asarray(x, float), 6).tolist())
+  table = lambda x: tuple(map(tuple, np.round(np.asarray(x, float), 6).tolist()))
+  noise = envs.default_config(config.model).get("ldot_noise", 0.0)
+  resolved = dataclasses.replace(
+      config, omega=float(np.round(float(robot.omega), 6)), mass=float(robot.mass),
+      stance=plain(stance), corners=table(foot + stance), other_foot_corners=table(other),
+      cmp_offset_max=plain(robot.cmp_offset_max), dt=float(np.round(float(robot.dt), 6)),
+      ldot_noise=float(config.ldot_noise if config.ldot_noise is not None else noise),
+      backend=plant.config.get("impl"))
+  return resolved, plant
 
 
-def check(config: CaptureConfig, plant=None):
-  """ValueError naming the key for anything a sweep cannot run with."""
-  if config.model not in MODELS:
-    raise ValueError(f"model: {config.model!r} is not one of {', '.join(MODELS)}")
+def check(config: CaptureConfig, plant):
+  """ValueError naming the key for anything a sweep of a resolved config cannot run with."""
   if config.space not in SPACES:
     raise ValueError(f"space: expected one of {SPACES}, got {config.space!r}")
-  if config.model == "humanoid" and config.space != "push":
-    raise ValueError("space: the humanoid starts from its stand keyframe, so only push "
-                     "space (dcm space sets an initial DCM)")
-  rollout.replans(config.model, config.replan)
-  for name in ("omega", "mass", "swing_time", "double_support", "final_double_support", "dt",
-               "horizon"):
+  if config.space == "dcm" and not plant.sets_initial_state:
+    raise ValueError(f"space: the {config.model} plant starts from its own model, so only "
+                     "push space (dcm space sets an initial DCM)")
+  for name in ("horizon",):
     value = getattr(config, name)
     if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
       raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
@@ -201,8 +191,6 @@ def check(config: CaptureConfig, plant=None):
     raise ValueError("horizon: shorter than one control step (dt)")
   if not isinstance(config.directions, int) or config.directions < 1:
     raise ValueError(f"directions: expected a count ≥ 1, got {config.directions!r}")
-  if not isinstance(config.max_steps, int) or config.max_steps < 1:
-    raise ValueError(f"max_steps: expected an integer ≥ 1, got {config.max_steps!r}")
   if not isinstance(config.chunk, int) or config.chunk < 0:
     raise ValueError(f"chunk: expected an integer ≥ 0, got {config.chunk!r}")
   magnitudes = _linspace("magnitude", config.magnitude)
@@ -215,70 +203,14 @@ def check(config: CaptureConfig, plant=None):
     raise ValueError("duration: must be > 0")
   if np.any(_values("onset", config.onset) < 0):
     raise ValueError("onset: must be ≥ 0")
-  for name in ("gains", "dob"):
-    if not isinstance(getattr(config, name), dict):
-      raise ValueError(f"{name}: expected a JSON object")
   corners = np.asarray(config.corners, float)
   other = np.asarray(config.other_foot_corners, float)
-  polygon.check_polygon("corners", corners)
   polygon.check_polygon("other_foot_corners", other)
   if other.shape != corners.shape or np.max(np.abs((other - other.mean(0)) -
                                                    (corners - corners.mean(0)))) > 1e-9:
     raise ValueError("other_foot_corners: must be the stance foot's corners translated "
                      "(the feet are one shape)")
-  stance = np.asarray(config.stance, float)
-  if stance.shape != (2,) or polygon.signed_distance(jnp.asarray(stance),
-                                                     jnp.asarray(corners)) > 0:
-    raise ValueError("stance: expected (x, y) inside corners")
-  plant, params = build(config, plant)
-  controller.check_params(params)
-
-
-def build(config: CaptureConfig, plant=None):
-  """The plant and controller parameters of a config (float32); `plant` (the humanoid's,
-  if made already) is used as it is."""
-  stance = np.asarray(config.stance, float)
-  corners = np.asarray(config.corners, float)
-  if config.model == "humanoid":
-    plant = _humanoid_plant(config.backend) if plant is None else plant
-  else:
-    plant = lip.default_params(
-        dt=config.dt, ldot_noise=config.ldot_noise, mass=config.mass,
-        height=dcm.GRAVITY / config.omega**2, cmp_offset_max=config.cmp_offset_max)
-    plant = plant._replace(foot=jnp.asarray(corners - stance, jnp.float32))
-  return plant, controller_params(config)
-
-
-def controller_params(config: CaptureConfig) -> controller.ControllerParams:
-  """The config's `ControllerParams` (float32)."""
-  f = lambda x: jnp.asarray(x, jnp.float32)
-  try:
-    gains = tracking.PIGains(**{k: f(v) for k, v in config.gains.items()})
-    dob = tracking.DOBParams(**{k: f(v) for k, v in config.dob.items()})
-  except TypeError as e:
-    raise ValueError(f"gains/dob: {e}") from None
-  return controller.default_params()._replace(
-      gains=gains, dob=dob, Q=f(config.Q), R=f(config.R), C=f(config.C),
-      step_min=f(config.step_min), step_max=f(config.step_max),
-      trigger_margin=f(config.trigger_margin), plan_margin=f(config.plan_margin),
-      preview=f(config.preview),
-      timing=trajectory.StepTiming(f(config.swing_time), f(config.double_support),
-                                   f(config.final_double_support)))
-
-
-def with_gains(config: CaptureConfig, path: str) -> CaptureConfig:
-  """The config with the values of a gains.json (`dcmjax tune`'s, read by
-  `tune.load_gains`) in its keys gains, dob, Q, R, C and trigger_margin, so that
-  the map's .npz records the gains it ran with."""
-  from dcmjax import tune
-
-  params = tune.load_gains(path, controller_params(config))
-  plain = lambda t: {k: np.asarray(v, float).tolist() for k, v in t._asdict().items()
-                     if v is not None}
-  vector = lambda x: tuple(np.asarray(x, float).tolist())
-  return dataclasses.replace(config, gains=plain(params.gains), dob=plain(params.dob),
-                             Q=vector(params.Q), R=vector(params.R), C=vector(params.C),
-                             trigger_margin=float(params.trigger_margin))
+  return config_lib.to_params(config)
 
 
 def grid(config: CaptureConfig):
@@ -295,7 +227,7 @@ def grid(config: CaptureConfig):
   return axes
 
 
-def _scenarios(config: CaptureConfig, flat: dict) -> lip.Scenario:
+def _scenarios(config: CaptureConfig, flat: dict) -> Scenario:
   """The scenarios of flattened grid points {axis: (n,) values}."""
   n = flat["direction"].shape[0]
   stance = np.asarray(config.stance, float)
@@ -318,18 +250,22 @@ def _scenarios(config: CaptureConfig, flat: dict) -> lip.Scenario:
     contact = np.broadcast_to(np.array([True, False]), (n, 2))
     step_now = np.ones(n, bool)
   f = lambda x: jnp.asarray(x, jnp.float32)
-  return lip.Scenario(jax.tree.map(f, pushes), f(feet), jnp.asarray(contact), f(com), f(vel),
-                      jnp.zeros(n, jnp.float32), jnp.asarray(step_now), jnp.zeros(n, jnp.int32))
+  return Scenario(jax.tree.map(f, pushes), f(feet), jnp.asarray(contact), f(com), f(vel),
+                  jnp.zeros(n, jnp.float32), jnp.asarray(step_now), jnp.zeros(n, jnp.int32))
 
 
-def _chunk_size(config: CaptureConfig, total: int) -> int:
+def _chunk_size(config: CaptureConfig, plant, total: int) -> int:
   """Scenarios per chunk: a quarter of the memory the rollouts run in (the device's on a
   GPU, else the host's available memory), at most 2^16 (2^20 on GPU), and the chunks
   balanced so that the last is not mostly padding."""
   if config.chunk:
     return min(config.chunk, total)
-  # bytes of state, buffers and outcome, generously
-  per_scenario = (512 << 10) if config.model == "humanoid" else 16 << 10
+  # bytes of state, buffers and outcome, generously: 32 plant states and 16 kB
+  with plant.scope():
+    state = jax.eval_shape(plant.reset, jax.random.key(0), quiet_stance(
+        push_lib.push(0.0, 0.0, 0.0, 1.0)))
+  per_scenario = (16 << 10) + 32 * sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state)
+                                       if hasattr(x, "dtype"))
   available = 8 << 30
   stats = None
   if jax.default_backend() == "gpu":
@@ -387,7 +323,7 @@ def analytic(config: CaptureConfig, directions):
   if config.space == "dcm":
     d0, d1 = capturability.capture_bounds(directions, corners, config.stance,
                                           config.cmp_offset_max, config.step_min,
-                                          config.step_max, config.omega, config.swing_time)
+                                          config.step_max, config.omega, config.swing)
     return {"analytic_offset": d1, "analytic_zero_step": d0}
   # Push space, no step: with the CMP held at the edge of the double-support
   # polygon ⊕ B (support function h from the CoM), a push F for τ leaves
@@ -408,12 +344,11 @@ def analytic(config: CaptureConfig, directions):
 def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   """Runs (or resumes) a sweep and writes `out` (.npz) and its PNG; returns the arrays.
 
-  The humanoid's plant keys are its model's (`plant_config`); the .npz's
-  config holds those."""
-  humanoid = _humanoid_plant(config.backend) if config.model == "humanoid" else None
-  config = plant_config(config, humanoid)
-  check(config, humanoid)
-  phases = config.swing_time + config.double_support + config.final_double_support
+  The plant keys left None are the plant's (`resolve`); the .npz's config holds the
+  values that ran."""
+  config, plant = resolve(config)
+  params = check(config, plant)
+  phases = config.swing + config.double_support + config.final_double_support
   if config.horizon < phases + 0.5:
     print(f"dcmjax capture: warning: horizon {config.horizon} s is shorter than a step's phases "
           f"({phases} s) plus 0.5 s to settle; rollouts that step cannot come to rest in it",
@@ -438,7 +373,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
       raise ValueError(f"{chunk_dir}: holds chunks of a different config; remove it or "
                        "choose another output")
   if manifest is None:
-    manifest = {"config": digest, "chunk": _chunk_size(config, total), "total": total}
+    manifest = {"config": digest, "chunk": _chunk_size(config, plant, total), "total": total}
     tmp = manifest_path + ".tmp"
     with open(tmp, "w") as f:
       json.dump(manifest, f)
@@ -447,9 +382,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   n_chunks = -(-total // size)
   devices = jax.local_devices()
   padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
-  if config.backend == "warp":  # its contact buffer sized for a chunk
-    humanoid = _humanoid_plant("warp", worlds=padded)
-  plant, params = build(config, humanoid)
+  if plant.max_batch is not None and padded > plant.max_batch:  # buffers sized for a chunk
+    plant = resolve(config, max_batch=padded)[1]
   steps = int(round(config.horizon / config.dt))
   done, t0, ran = 0, time.perf_counter(), 0
   host, hosts = jax.process_index(), jax.process_count()
@@ -461,8 +395,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
       scen = rollout.shard(_scenarios(config, {k: v[rows] for k, v in flat.items()}),
                            devices)
       outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
-                                   max_steps=config.max_steps,
-                                   replan=rollout.replans(config.model, config.replan))
+                                   max_steps=config.max_steps, replan=config.replan)
       arrays = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
       _atomic_save(path, **arrays)
       ran += 1

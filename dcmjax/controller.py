@@ -1,12 +1,12 @@
 """The push-recovery controller: PI DCM law with the DOB, step trigger, QP step choice.
 
-Plant-agnostic: it reads an observation (`envs.lip.Observation`: CoM, its
+Plant-agnostic: it reads an observation (`dcmjax.types.Observation`: CoM, its
 velocity, the feet, contact flags, measured l̇, time) and returns a command
-(`envs.lip.Command`: CoP, CMP, contact, footstep). The reduced-order model and
-the humanoid run the same functions.
+(`dcmjax.types.Command`: CoP, CMP, contact, footstep). The reduced-order
+model and the humanoid run the same functions.
 
-One control step (`control`) is three functions, so that a batch can solve
-the step QPs only where they are needed (`dcmjax.rollout`):
+One control step is these functions, so that a batch can solve the step QPs
+only where they are needed (`dcmjax.loop.step` calls them):
 
   `needs_step`: the DCM is outside the support polygon by more than
       `trigger_margin` (paper: 1.5 cm) in double support, or the scenario
@@ -14,7 +14,10 @@ the step QPs only where they are needed (`dcmjax.rollout`):
   `begin_step`: the two QPs (Eq. 11–14), one with each foot as the stance
       foot, solved in one batch; the cheaper converged plan and its DCM
       trajectory (Sec. IV-C);
-  `finish`: track the reference with the DOB-augmented PI law (Eq. 5–9).
+  `needs_replan`, `replan_step`: with replanning on, the footstep re-solved
+      during a swing;
+  `finish`: track the reference with the DOB-augmented PI law (Eq. 5–9);
+  `feedback`: the momentum rate the plant realised, the DOB's l̇_a.
 
 The reference is, standing, the centre of the support polygon at rest and,
 after a step, the step's trajectory: swing on the stance foot, heel strike at
@@ -33,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcmjax import dcm, polygon, step, tracking, trajectory
-from envs.lip import Command, LipParams, Observation, apply_limits, support_polygon
+from dcmjax.types import Command, Observation, Robot, apply_limits, support_polygon
 
 
 class ControllerParams(NamedTuple):
@@ -114,15 +117,15 @@ def observed_omega(obs: Observation):
   return dcm.omega_from_height(obs.com[2], obs.com_vel[2])
 
 
-def init(plant: LipParams, params: ControllerParams, obs: Observation, step_now, stance,
+def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, stance,
          max_steps: int) -> ControllerState:
   """The state at t = 0; with `step_now` a step on `stance` starts at the first control step."""
   dtype = obs.com.dtype
   # A placeholder trajectory (unused until a step starts): a plan at the CoM.
   still = step.StepPlan(*[obs.com[:2]] * 5, *[jnp.zeros((), dtype)] * 2, jnp.asarray(False),
-                        jnp.zeros(plant.foot.shape[0], dtype))
+                        jnp.zeros(robot.foot.shape[0], dtype))
   traj = trajectory.plan_trajectory(still, obs.com, obs.com, observed_omega(obs)[0], obs.com[:2],
-                                    plant.height, params.timing)
+                                    robot.height, params.timing)
   no = jnp.asarray(False)
   return ControllerState(
       tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype), traj,
@@ -132,7 +135,7 @@ def init(plant: LipParams, params: ControllerParams, obs: Observation, step_now,
       jnp.zeros((max_steps,), dtype), obs.com)
 
 
-def problems(plant: LipParams, params: ControllerParams, state: ControllerState,
+def problems(robot: Robot, params: ControllerParams, state: ControllerState,
              obs: Observation) -> step.StepProblem:
   """The two step QPs, stance = right then left, as a StepProblem with a leading axis of 2.
 
@@ -143,20 +146,20 @@ def problems(plant: LipParams, params: ControllerParams, state: ControllerState,
   disturbance = tracking.dob_estimate(params.dob, state.tracker.dob)
   omega, _ = observed_omega(obs)
   xi = dcm.dcm(obs.com, obs.com_vel, omega) + (
-      params.preview * disturbance / (plant.mass * omega**2))
+      params.preview * disturbance / (robot.mass * omega**2))
   mirror = jnp.array([1.0, -1.0], xi.dtype)
   lo = jnp.stack([params.step_min, jnp.minimum(params.step_min * mirror, params.step_max * mirror)])
   hi = jnp.stack([params.step_max, jnp.maximum(params.step_min * mirror, params.step_max * mirror)])
   two = lambda x: jnp.broadcast_to(x, (2,) + jnp.shape(x))
   return step.StepProblem(
       xi0=two(xi[:2]), omega=two(omega), swing_time=two(params.timing.swing),
-      stance=obs.feet, corners=plant.foot[None] + obs.feet[:, None],
-      cmp_offset_max=two(jnp.maximum(plant.cmp_offset_max - params.plan_margin, 0.0)),
+      stance=obs.feet, corners=robot.foot[None] + obs.feet[:, None],
+      cmp_offset_max=two(jnp.maximum(robot.cmp_offset_max - params.plan_margin, 0.0)),
       step_min=lo, step_max=hi,
       Q=two(params.Q), R=two(params.R), C=two(params.C))
 
 
-def needs_step(plant: LipParams, params: ControllerParams, state: ControllerState,
+def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
                obs: Observation):
   """() bool: a step starts now (the trigger, in double support, or a pending step).
 
@@ -168,10 +171,10 @@ def needs_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   polygon exceeds cmp_offset_max + margin on an axis.
   """
   xi = dcm.dcm(obs.com, obs.com_vel, observed_omega(obs)[0])[:2]
-  support = support_polygon(plant.foot, obs.feet, obs.contact)
+  support = support_polygon(robot.foot, obs.feet, obs.contact)
   offset = xi - polygon.project(xi, support)
   margin = params.trigger_margin
-  outside = jnp.where(state.stepping, jnp.any(jnp.abs(offset) > plant.cmp_offset_max + margin),
+  outside = jnp.where(state.stepping, jnp.any(jnp.abs(offset) > robot.cmp_offset_max + margin),
                       jnp.sqrt(jnp.sum(offset**2)) > margin)
   # No new step during a swing, whatever the contact sensing says (a humanoid's
   # swing foot leaves the ground a few control steps after lift-off is commanded).
@@ -179,14 +182,14 @@ def needs_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   return state.pending | (obs.contact[0] & obs.contact[1] & outside & ~swinging)
 
 
-def begin_step(plant: LipParams, params: ControllerParams, state: ControllerState,
+def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
                obs: Observation) -> ControllerState:
   """Starts a step: both QPs, the cheaper converged plan, its trajectory.
 
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
   """
-  plans = jax.vmap(step._solve)(problems(plant, params, state, obs))
+  plans = jax.vmap(step._solve)(problems(robot, params, state, obs))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
       (state.forced < 0) | (jnp.arange(2) == state.forced))
   # Ties (within 1e-4 of the cost: a push straight ahead) go to the right foot as
@@ -200,7 +203,7 @@ def begin_step(plant: LipParams, params: ControllerParams, state: ControllerStat
   omega, _ = observed_omega(obs)
   xi = dcm.dcm(obs.com, obs.com_vel, omega)
   traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[stance],
-                                    plant.height, params.timing)
+                                    robot.height, params.timing)
   log = (jnp.arange(max_steps) == state.steps) & start
   pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(start, a, b), new, old)
   return state._replace(
@@ -221,7 +224,7 @@ def needs_replan(params: ControllerParams, state: ControllerState, obs: Observat
   return state.stepping & (left > params.replan_until) & (obs.t > state.start)
 
 
-def replan_step(plant: LipParams, params: ControllerParams, state: ControllerState,
+def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
            obs: Observation) -> ControllerState:
   """Mid-swing step adjustment (ours; the paper plans once, at lift-off).
 
@@ -238,12 +241,12 @@ def replan_step(plant: LipParams, params: ControllerParams, state: ControllerSta
   """
   elapsed = obs.t - state.start
   left = params.timing.swing - elapsed
-  problem = jax.tree.map(lambda x: x[state.stance], problems(plant, params, state, obs))
+  problem = jax.tree.map(lambda x: x[state.stance], problems(robot, params, state, obs))
   plan = step._solve(problem._replace(swing_time=left))
   omega, _ = observed_omega(obs)
   xi = dcm.dcm(obs.com, obs.com_vel, omega)
   traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[state.stance],
-                                    plant.height, params.timing._replace(swing=left))
+                                    robot.height, params.timing._replace(swing=left))
   traj = traj._replace(start=traj.start + elapsed)
   ok = plan.converged
   log = (jnp.arange(state.step_foot.shape[0]) == state.steps - 1) & ok
@@ -252,7 +255,7 @@ def replan_step(plant: LipParams, params: ControllerParams, state: ControllerSta
                         step_pos=jnp.where(log[:, None], plan.footstep, state.step_pos))
 
 
-def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
+def finish(robot: Robot, params: ControllerParams, state: ControllerState,
            obs: Observation):
   """Tracks the reference (Eq. 5–9); returns (state, command)."""
   omega, omega_dot = observed_omega(obs)
@@ -261,35 +264,28 @@ def finish(plant: LipParams, params: ControllerParams, state: ControllerState,
   # slid).
   tau = obs.t - state.start
   sample = trajectory.sample(state.traj, tau)
-  centre = jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), plant.height[None]])
+  centre = jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), robot.height[None]])
   following = state.stepping & (tau < state.traj.start[-1])
   xi_ref = jnp.where(following, sample.xi, centre)
   xi_dot_ref = jnp.where(following, sample.xi_dot, 0.0)
   ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, omega_dot)
   out, tracker = tracking.track(params.gains, params.dob, state.tracker, obs.com, obs.com_vel,
-                                ref, plant.mass, obs.ldot, plant.dt)
+                                ref, robot.mass, obs.ldot, robot.dt)
   swinging = state.stepping & (tau < params.timing.swing)
   contact = jnp.where(swinging, jnp.arange(2) == state.stance, True)
-  # Command what the plant can realise, and give the observer that command
-  # as l̇_a: compared with an unrealisable one, a saturated CMP would read as
-  # a disturbance, and the DOB would wind up against the limit.
+  # Command what the plant can realise. The observer's l̇_a is what the plant
+  # reports it realised (`feedback`): compared with an unrealisable command, a
+  # saturated CMP would read as a disturbance, and the DOB would wind up
+  # against the limit.
   feet = jnp.where((contact & ~obs.contact)[:, None], state.footstep, obs.feet)
-  support = support_polygon(plant.foot, feet, contact)
-  cop, cmp = apply_limits(out.vrp[:2], out.vrp[:2], support, plant.cmp_offset_max)
-  realised = dcm.momentum_rate(obs.com, jnp.concatenate([cmp, out.vrp[2:]]), omega, plant.mass,
-                               omega_dot)
+  support = support_polygon(robot.foot, feet, contact)
+  cop, cmp = apply_limits(out.vrp[:2], out.vrp[:2], support, robot.cmp_offset_max)
   command = Command(cop=cop, cmp=cmp, vrp_z=out.vrp[2], contact=contact,
                     footstep=state.footstep, touchdown=state.start + params.timing.swing)
-  return state._replace(tracker=tracker._replace(commanded=realised), xi_ref=xi_ref), command
+  return state._replace(tracker=tracker, xi_ref=xi_ref), command
 
 
-def control(plant: LipParams, params: ControllerParams, state: ControllerState,
-            obs: Observation, replan: bool = False):
-  """One whole control step for one robot (the step QPs under `lax.cond`); `replan`
-  (static) adjusts the footstep during a swing (`replan_step`)."""
-  state = jax.lax.cond(needs_step(plant, params, state, obs),
-                       lambda s: begin_step(plant, params, s, obs), lambda s: s, state)
-  if replan:
-    state = jax.lax.cond(needs_replan(params, state, obs),
-                         lambda s: replan_step(plant, params, s, obs), lambda s: s, state)
-  return finish(plant, params, state, obs)
+def feedback(state: ControllerState, realised_rate) -> ControllerState:
+  """The momentum rate (3,) N the plant realised over the last step, as the DOB's l̇_a
+  (Eq. 7) for the next one."""
+  return state._replace(tracker=state.tracker._replace(commanded=realised_rate))

@@ -6,9 +6,13 @@ hit its pelvis, once with the DOB and once without (k_d = 0); writes
 `dob.png` (the DOB estimate against the applied force) and `dcm.png` (DCM
 setpoint and estimate, and the VRP, in x and y).
 
+Both runs are the closed loop (`dcmjax.rollout`) with the step trigger off
+(`trigger_margin` 1 km): the PI law with the DOB and the whole-body
+controller, standing.
+
 summary.json, per run:
-  recovered: bool, standing at the end (pelvis above 0.8 m all along, CoM
-    back within 2 cm of where it started);
+  recovered: bool, standing at the end (no fall, `dcmjax.loop.fall_reason`,
+    and the CoM back within 2 cm of where it started);
   steps: [] (standing: no steps);
   peak_dcm_error: max |ξ_r − ξ| over x-y, m;
   dob_peak_estimate: max |l̇_d| per axis, N;
@@ -46,12 +50,12 @@ DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 2.0, 0.3), (50.0, np.pi, 3.5, 0
 DOB_HORIZON = 7.0
 
 
-def _summary(series, dt):
+def _summary(outcome, series, dt):
   xy = lambda k: series[k][:, :2]
   error = np.linalg.norm(xy("xi_ref") - xy("xi"), axis=-1)
   drift = np.linalg.norm(series["com"][-1, :2] - series["com"][0, :2])
   return {
-      "recovered": bool(np.all(series["pelvis_z"] > 0.8) and drift < 0.02),
+      "recovered": bool(not np.isfinite(outcome.fall_time[0]) and drift < 0.02),
       "steps": [],
       "peak_dcm_error": float(error.max()),
       "dob_peak_estimate": np.abs(series["disturbance"]).max(axis=0).tolist(),
@@ -59,31 +63,36 @@ def _summary(series, dt):
   }
 
 
+STANDING_TRIGGER = 1e3  # m: a trigger margin no DCM reaches, so the robot never steps
+
+
 def run_dob(out_dir: str, gains: str | None = None) -> dict:
   import jax
-  import jax.numpy as jnp
 
-  from dcmjax import controller, tune, wholebody
-  from envs import humanoid, lip, push
+  import envs
+  from dcmjax import config as config_lib
+  from dcmjax import rollout
+  from dcmjax.types import quiet_stance
+  from envs import push
 
-  env = humanoid.HumanoidEnv()
-  schedule = push.make_schedule(*zip(*DOB_PUSHES))
-  scenario = lip.quiet_stance(schedule)
-  params = controller.default_params()
+  config = config_lib.ControllerConfig()
   if gains is not None:
-    params = tune.load_gains(gains, params)
-  dob = params.dob
-  k_d = jnp.stack([dob.k_d, jnp.zeros(3, jnp.float32)])
-  with jax.enable_x64(False):
-    run = jax.jit(jax.vmap(lambda k: wholebody.balance(
-        env, scenario, params.gains, dob._replace(k_d=k), DOB_HORIZON)))
-    series = jax.tree.map(np.asarray, run(k_d))
-  runs = {name: {k: v[i] for k, v in series.items()}
-          for i, name in enumerate(("with_dob", "without_dob"))}
-  summary = {name: _summary(s, env.dt) for name, s in runs.items()}
+    config = config_lib.with_gains(config, gains)
+  params = config_lib.to_params(config)._replace(trigger_margin=STANDING_TRIGGER)
+  plant = envs.make("humanoid")
+  os.makedirs(out_dir, exist_ok=True)
+  with plant.scope():
+    scenario = jax.tree.map(lambda x: x[None], quiet_stance(push.make_schedule(*zip(*DOB_PUSHES))))
+    runs, outcomes = {}, {}
+    for name, k_d in (("with_dob", params.dob.k_d), ("without_dob", 0.0 * params.dob.k_d)):
+      outcome, rec = rollout.rollout(plant, params._replace(dob=params.dob._replace(k_d=k_d)),
+                                     scenario, DOB_HORIZON, record=True)
+      outcomes[name] = jax.tree.map(np.asarray, outcome)
+      runs[name] = {k: np.asarray(v)[0] for k, v in rec._asdict().items()}
+  dt = float(plant.robot.dt)
+  summary = {name: _summary(outcomes[name], s, dt) for name, s in runs.items()}
   better = 1.0 - summary["with_dob"]["peak_dcm_error"] / summary["without_dob"]["peak_dcm_error"]
   summary["peak_dcm_error_reduction"] = float(better)
-  os.makedirs(out_dir, exist_ok=True)
   with open(os.path.join(out_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=2)
   _figures(runs, out_dir)
@@ -143,14 +152,17 @@ def _rms(error, rows):
 
 def run_step(name: str, out_dir: str, video: str | None = None,
              gains: str | None = None) -> dict:
+  from dcmjax import config as config_lib
   from dcmjax import simulate
 
   config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
-                                   horizon=STEP_HORIZON, gains=gains)
+                                   horizon=STEP_HORIZON)
+  if gains is not None:
+    config = config_lib.with_gains(config, gains)
   outcome, series = simulate.run(config, out_dir, video)
   t = series["t"]
   steps = []
-  for _, foot, position, lift, strike in simulate._steps(outcome, config.swing):
+  for _, foot, position, lift, strike in simulate.steps_taken(outcome, config.swing):
     before = max(int(np.searchsorted(t, lift)) - 1, 0)  # the last row before lift-off
     steps.append({"foot": foot, "position": position.tolist(),
                   "start_position": series["feet"][before, ("right", "left").index(foot)].tolist(),

@@ -1,7 +1,7 @@
 """One closed-loop push-recovery scenario (paper Sec. V-B.2, Fig. 10 and 12).
 
-`run(config, out_dir)` rolls the reduced-order model (`envs.lip`) under the
-controller (`dcmjax.controller`) from quiet double stance through a push
+`run(config, out_dir)` rolls a plant (`envs.make`: the reduced-order model by
+default) under the controller (`dcmjax.controller`) from quiet double stance through a push
 schedule, prints a summary and writes `simulate.json` (config, outcome, time
 series), `simulate.png` (x and y against time and a top view, as Fig. 10/12)
 and `dob.png` (the DOB estimate against the applied force).
@@ -10,10 +10,12 @@ Time series (`simulate.json` "series"), one row per control step k, t_k its
 end: com, com_vel, xi (the DCM estimate ξ = x + ẋ/ω), feet and contact at
 t_k; xi_ref, vrp (commanded), cop, cmp (realised), push (applied) and
 disturbance (the DOB's low-passed l̇ − l̇_a, before the deadband) and ldot
-(the measured momentum rate, N) over [t_k − dt, t_k). The humanoid's also
-have qpos (its MuJoCo state at t_k) and realised_rate (the momentum rate its
-whole-body controller's contact forces were to give, N). Non-finite outcome values (fall_time, time_to_rest when
-there is none) are written as null.
+(the measured momentum rate, N) and realised_rate (the momentum rate the
+plant's actuation was to give, N) over [t_k − dt, t_k); support (the support
+polygon), configuration (the plant's generalised positions: the humanoid's
+qpos, the point mass's CoM) and fell at t_k (`dcmjax.loop.Record`).
+Non-finite outcome values (fall_time, time_to_rest when there is none) are
+written as null.
 """
 
 import dataclasses
@@ -23,40 +25,26 @@ import os
 
 import numpy as np
 
-MODELS = ("lip", "humanoid")
+from dcmjax.config import ControllerConfig
+
 PAPER_PUSHES = ((120.0, 0.0, 0.1, 0.25), (110.0, 90.0, 0.1, 0.25))
 
 
 @dataclasses.dataclass
-class SimulateConfig:
-  """Fig. 12's push (120 N forward + 110 N to the left, 0.25 s) unless marked as ours."""
-  VARIABLE_LENGTH = ("pushes",)  # (not a field) keys of any length for cli._load_config
-  model: str = "lip"           # "lip" (reduced-order) or "humanoid" (MJX, thor_lite)
+class SimulateConfig(ControllerConfig):
+  """Fig. 12's push (120 N forward + 110 N to the left, 0.25 s) unless marked as ours; the
+  controller's keys are `config.ControllerConfig`'s."""
+  VARIABLE_LENGTH = ("pushes",)  # (not a field) keys of any length for the config loader
+  model: str = "lip"           # a plant of `envs.make`: "lip" (reduced-order) or "humanoid"
   # (magnitude N, direction deg (0 = +x forward, 90 = +y left), onset s, duration s) per push
   pushes: tuple = dataclasses.field(default_factory=lambda: PAPER_PUSHES)
   horizon: float = 5.0        # s (ours)
-  dt: float | None = None     # s, control period; None: 0.005 (ours) for the reduced-order
-                              #   model, the model's 0.008 for the humanoid
-  max_steps: int = 2          # (ours)
-  ldot_noise: float = 0.0     # N, std of the l̇ measurement noise (ours)
+  dt: float | None = None     # s, control period; None: the plant's (0.005 on the
+                              #   reduced-order model, the model's 0.008 on the humanoid)
+  ldot_noise: float | None = None  # N, std of the l̇ measurement noise (ours); None: the
+                                   #   plant's (none)
   seed: int = 0               # PRNG seed of the noise (ours)
   stance_width: float = 0.152  # m, distance between the foot centres
-  Q: tuple = (0.001, 0.001)   # Eq. 12 weights
-  R: tuple = (5.0, 0.3)
-  C: tuple = (0.1, 0.1)
-  trigger_margin: float = 0.015  # m, DCM outside the support polygon that starts a step
-  step_min: tuple = (-0.5, 0.12)  # m, footstep − stance for the right foot as stance (ours)
-  step_max: tuple = (0.7, 0.6)    # m (ours)
-  swing: float = 0.5                  # s
-  double_support: float = 0.5         # s
-  final_double_support: float = 1.0   # s
-  preview: float = 0.0        # share of the DOB estimate the step QP assumes lasts the swing
-                              #   (0: the paper's QP)
-  plan_margin: float = 0.005  # m, CMP box shrink the QP plans with (ours)
-  replan: bool | None = None  # re-solve the footstep during the swing (ours); None: on for
-                              #   the humanoid, off (the paper) for the reduced-order model
-  gains: str | None = None    # a gains.json (`dcmjax tune`) whose values replace the PI
-                              #   gains, the DOB's and Q, R, C, trigger_margin above
 
 
 def _number(name, value, positive=False, nonnegative=False):
@@ -108,74 +96,47 @@ def _pushes(value):
   return np.array(rows, float)
 
 
-def _check_model(model):
-  if model not in MODELS:
-    raise ValueError(f"model {model!r} is not one of {', '.join(MODELS)}")
-
-
 def build(config: SimulateConfig):
   """Validated (plant, controller params, scenario, pushes (P, 4)); ValueError names a bad key."""
   import jax.numpy as jnp
 
-  from dcmjax import controller
-  from dcmjax import rollout as rollout_lib
-  from envs import lip
+  import envs
+  from dcmjax import config as config_lib
+  from dcmjax.types import quiet_stance
   from envs import push as push_lib
 
-  _check_model(config.model)
   pushes = _pushes(config.pushes)
   _number("horizon", config.horizon, positive=True)
-  _integer("max_steps", config.max_steps, 1)
   _integer("seed", config.seed, 0)
-  noise = _number("ldot_noise", config.ldot_noise, nonnegative=True)
   width = _number("stance_width", config.stance_width, positive=True)
-  rollout_lib.replans(config.model, config.replan)
-  if config.model == "humanoid":
-    from dcmjax import wholebody
-    from envs import humanoid
-    if noise > 0:
-      raise ValueError("ldot_noise: the humanoid measures l̇ without noise (use model lip)")
-    plant = wholebody.HumanoidPlant(humanoid.HumanoidEnv())
-    if config.dt is not None and abs(float(config.dt) - float(plant.robot.dt)) > 1e-9:
-      raise ValueError(f"dt: the humanoid's control period is its model's, "
-                       f"{float(plant.robot.dt):g} s; got {config.dt}")
-  else:
-    dt = 0.005 if config.dt is None else _number("dt", config.dt, positive=True)
-    plant = lip.default_params(dt=dt, ldot_noise=noise, dtype=jnp.float32)
-  dt = float(rollout_lib.as_env(plant).robot.dt)
-  steps = round(float(config.horizon) / dt)
-  if steps < 1:
+  options = {}
+  if config.dt is not None:
+    options["dt"] = _number("dt", config.dt, positive=True)
+  if config.ldot_noise is not None:
+    options["ldot_noise"] = _number("ldot_noise", config.ldot_noise, nonnegative=True)
+  known = envs.default_config(config.model) if config.model in envs.NAMES else {}
+  for key in options:
+    if config.model in envs.NAMES and key not in known:
+      raise ValueError(f"{key}: the {config.model} plant takes none (its comes from its "
+                       f"model); leave it out or null")
+  params = config_lib.to_params(config)
+  plant = envs.make(config.model, **options)
+  dt = float(plant.robot.dt)
+  if round(float(config.horizon) / dt) < 1:
     raise ValueError(f"horizon: {config.horizon} s is shorter than one control step "
                      f"(dt = {dt} s)")
-  vectors = {}
-  for name in ("Q", "R", "C", "step_min", "step_max"):
-    value = getattr(config, name)
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
-      raise ValueError(f"{name}: expected 2 numbers (x, y), got {value!r}")
-    vectors[name] = [_number(f"{name}[{i}]", v) for i, v in enumerate(value)]
-  timing = [_number(name, getattr(config, name), positive=True)
-            for name in ("swing", "double_support", "final_double_support")]
-  scalars = {name: _number(name, getattr(config, name))
-             for name in ("trigger_margin", "preview", "plan_margin")}
-  params = controller.default_params(dtype=jnp.float32, **scalars, **vectors)
-  params = params._replace(timing=type(params.timing)(*[jnp.asarray(t, jnp.float32)
-                                                        for t in timing]))
-  controller.check_params(params)
-  if config.gains is not None:
-    from dcmjax import tune
-    params = tune.load_gains(config.gains, params)
   # At least two pushes (the others of zero force), so that runs of one and of
   # two pushes share a compiled program.
   padded = np.concatenate([pushes, np.tile([[0.0, 0.0, 0.0, 1.0]], (max(0, 2 - len(pushes)), 1))])
   schedule = push_lib.make_schedule(padded[:, 0], np.radians(padded[:, 1]), padded[:, 2],
                                     padded[:, 3])
-  scenario = lip.quiet_stance(schedule, stance_width=width, dtype=jnp.float32)
+  scenario = quiet_stance(schedule, stance_width=width, dtype=jnp.float32)
   return plant, params, scenario, pushes
 
 
 def simulate(config: SimulateConfig, built=None):
-  """Runs the scenario; returns (outcome, series): the Outcome's and the Record's fields, numpy
-  (the humanoid's also "qpos"). `built`: `build(config)`'s result, if made already."""
+  """Runs the scenario; returns (outcome, series): the Outcome's and the Record's fields,
+  numpy. `built`: `build(config)`'s result, if made already."""
   import jax
   import jax.numpy as jnp
 
@@ -186,10 +147,9 @@ def simulate(config: SimulateConfig, built=None):
   keys = jax.random.key(int(config.seed))[None]
   outcome, rec = rollout.rollout(plant, params, batched, float(config.horizon), keys=keys,
                                  max_steps=int(config.max_steps), record=True,
-                                 replan=rollout.replans(config.model, config.replan))
+                                 replan=config.replan)
   outcome = {k: np.asarray(v)[0] for k, v in outcome._asdict().items()}
-  series = {k: np.asarray(v)[0] for k, v in rec._asdict().items() if k != "plant"}
-  series.update({k: np.asarray(v)[0] for k, v in rec.plant.items()})
+  series = {k: np.asarray(v)[0] for k, v in rec._asdict().items()}
   return outcome, series
 
 
@@ -204,7 +164,7 @@ def _finite_or_none(x):
   return [_finite_or_none(v) for v in x]
 
 
-def _steps(outcome, swing):
+def steps_taken(outcome, swing):
   """[(k, swing foot name, landing (2,), lift-off s, heel strike s)] of the steps taken."""
   names = ("right", "left")
   out = []
@@ -228,7 +188,7 @@ def summary(config, outcome, series, reasons) -> str:
   text.append("recovered" if bool(outcome["recovered"]) else f"NOT recovered ({reason})")
   if math.isfinite(float(outcome["fall_time"])):
     text[-1] += f" at t = {float(outcome['fall_time']):.3f} s"
-  steps = _steps(outcome, float(config.swing))
+  steps = steps_taken(outcome, float(config.swing))
   fall = float(outcome["fall_time"])
   if steps:
     text.append(f"after {len(steps)} step(s): " + "; ".join(
@@ -252,12 +212,14 @@ def run(config: SimulateConfig, out_dir: str | None, video: str | None = None):
   with `video` (the humanoid only) also that MP4 or GIF (`dcmjax.video.render`)."""
   from dcmjax import rollout
 
-  if video is not None and config.model != "humanoid":
-    raise ValueError("--video: renders the humanoid (--model humanoid), not the point mass")
   built = build(config)
   plant, params, _, pushes = built
-  robot = rollout.as_env(plant).robot
-  config = dataclasses.replace(config, dt=float(robot.dt))
+  if video is not None and plant.render_model is None:
+    raise ValueError(f"--video: the {config.model} plant has no model to render (the "
+                     f"humanoid has)")
+  robot = plant.robot
+  config = dataclasses.replace(config, dt=float(robot.dt),
+                               ldot_noise=float(config.ldot_noise or 0.0))
   outcome, series = simulate(config, built)
   print(summary(config, outcome, series, rollout.REASONS))
   if out_dir:
@@ -268,7 +230,7 @@ def run(config: SimulateConfig, out_dir: str | None, video: str | None = None):
     result["reason_name"] = rollout.REASONS[int(outcome["reason"])]
     result["steps_taken"] = [
         {"foot": foot, "position": p.tolist(), "lift_off": lift, "heel_strike": strike}
-        for _, foot, p, lift, strike in _steps(outcome, float(config.swing))]
+        for _, foot, p, lift, strike in steps_taken(outcome, float(config.swing))]
     data = {"config": saved_config, "omega": float(robot.omega), "outcome": result,
             "series": {k: _finite_or_none(v) for k, v in series.items()}}
     with open(os.path.join(out_dir, "simulate.json"), "w") as f:
@@ -279,18 +241,18 @@ def run(config: SimulateConfig, out_dir: str | None, video: str | None = None):
                 os.path.join(out_dir, "dob.png"))
     print(f"wrote {out_dir}/simulate.json, {out_dir}/simulate.png and {out_dir}/dob.png")
   if video is not None:
-    render_video(plant.env.model, series, float(robot.dt), video)
+    render_video(plant.render_model, series, float(robot.dt), video)
   return outcome, series
 
 
 def render_video(model, series, dt, path):
-  """The humanoid's rollout as a video, the push drawn on the pelvis; stops at a fall."""
+  """The rollout (its `configuration` series, the qpos of `model`) as a video, the push
+  drawn on the pelvis; stops at a fall."""
   from dcmjax import video as video_lib
 
-  rows = len(series["t"])
-  finite = np.all(np.isfinite(series["qpos"]), axis=1)
-  end = rows if finite.all() else int(np.argmin(finite))
-  video_lib.render(model, series["qpos"][:end], path, dt=dt, push=series["push"][:end])
+  end = int(np.argmax(series["fell"])) + 1 if series["fell"].any() else len(series["t"])
+  video_lib.render(model, series["configuration"][:end], path, dt=dt,
+                   push=series["push"][:end])
   print(f"wrote {path}")
 
 
@@ -308,7 +270,7 @@ def _events(ax, config, outcome):
   fall = float(outcome["fall_time"])
   labels = {"trigger / lift-off", "heel strike", "push"}
   label = lambda name: (labels.discard(name) or name) if name in labels else None
-  for _, _, _, lift, strike in _steps(outcome, float(config.swing)):
+  for _, _, _, lift, strike in steps_taken(outcome, float(config.swing)):
     if lift < fall:
       ax.axvline(lift, color="tab:red", lw=0.8, ls=":", label=label("trigger / lift-off"))
     if strike < fall:
@@ -361,7 +323,7 @@ def _figure(config, outcome, series, foot, reasons, path):
       top.plot(closed[:, 0], closed[:, 1], color=colors[f], lw=1.0 if drawn is None else 1.5,
                ls="--" if drawn is None else "-", label=label)
       drawn = feet[i, f]
-  for k, foot_name, p, _, strike in _steps(outcome, float(config.swing)):
+  for k, foot_name, p, _, strike in steps_taken(outcome, float(config.swing)):
     top.plot(*p, "x", color=colors[names.index(foot_name)], ms=9, mew=2,
              label=f"footstep {k + 1} [{p[0]:.3f}, {p[1]:.3f}]")
   top.plot(series["xi"][:, 0], series["xi"][:, 1], color="tab:orange", label="DCM ξ")
@@ -419,14 +381,14 @@ def _dob_figure(config, outcome, series, deadband, path):
 
 def _handler(args):
   from dcmjax import cli
+  from dcmjax import config as config_lib
 
-  if args.model is not None:
-    _check_model(args.model)
   pushes = None if args.push is None else tuple(tuple(p) for p in args.push)
   overrides = {"model": args.model, "pushes": pushes, "horizon": args.horizon,
-               "dt": args.dt, "max_steps": args.max_steps, "ldot_noise": args.noise,
-               "gains": args.gains}
+               "dt": args.dt, "max_steps": args.max_steps, "ldot_noise": args.noise}
   config = cli._load_config(SimulateConfig, args.config, overrides)
+  if args.gains is not None:
+    config = config_lib.with_gains(config, args.gains)
   run(config, args.out, args.video)
 
 

@@ -1,4 +1,5 @@
-"""Plants for dcmjax behind one interface: `reset(key, scenario) -> State`, `step(state) -> State`.
+"""Plants for dcmjax behind one interface (`envs.base`): the reduced-order model
+(`envs.lip`) and the MJX humanoid (`envs.humanoid`). `envs.make(name, **config)`
+builds one."""
 
-The reduced-order (LIP) plant and the MJX humanoid live here (issues 3 and 4).
-"""
+from envs.base import NAMES, Info, Metrics, Plant, State, default_config, make

@@ -5,10 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcmjax import capturability, controller, polygon, rollout
-from envs import lip, push
+import envs
+from dcmjax import capturability, controller, loop, polygon, rollout, types
+from envs import lip, push  # noqa: F401
 
-PLANT = lip.default_params()
+PLANT = envs.make("lip")
 PARAMS = controller.default_params()
 
 
@@ -18,7 +19,7 @@ def stack(scenarios):
 
 def pushes(magnitudes, directions, onset=0.1, duration=0.25):
   """Quiet-stance scenarios, one push each."""
-  return stack([lip.quiet_stance(push.push(m, d, onset, duration))
+  return stack([types.quiet_stance(push.push(m, d, onset, duration))
                 for m, d in zip(magnitudes, directions)])
 
 
@@ -29,7 +30,7 @@ def test_double_support_polygon_is_the_hull_of_both_feet():
   foot = jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1))
   for _ in range(20):
     feet = jnp.asarray(rng.uniform(-0.4, 0.4, (2, 2)))
-    support = lip.support_polygon(foot, feet, jnp.array([True, True]))
+    support = types.support_polygon(foot, feet, jnp.array([True, True]))
     hull = jnp.asarray(capturability.convex_hull(np.concatenate([foot + feet[0], foot + feet[1]])))
     for point in rng.uniform(-0.7, 0.7, (20, 2)):
       point = jnp.asarray(point)
@@ -41,32 +42,32 @@ def test_double_support_polygon_is_the_hull_of_both_feet():
       e, s = polygon.edge_distance(point, support), polygon.signed_distance(point, hull)
       assert (e <= 0) == (s <= 0)
       assert e <= s + 1e-12 if s > 0 else abs(e - s) < 1e-12
-  single = lip.support_polygon(foot, feet, jnp.array([False, True]))
+  single = types.support_polygon(foot, feet, jnp.array([False, True]))
   np.testing.assert_allclose(np.unique(np.asarray(single), axis=0),
                              np.unique(np.asarray(foot + feet[1]), axis=0))
 
 
 def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
-  env = lip.LipEnv(lip.default_params(dtype=jnp.float64))
-  scenario = lip.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
+  env = envs.make("lip", dtype="float64")
+  scenario = types.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
   state = env.reset(jax.random.key(0), scenario._replace(com_vel=jnp.array([0.1, 0.0])))
-  command = lip.Command(cop=jnp.array([0.02, -0.05]), cmp=jnp.array([0.05, -0.05]),
-                        vrp_z=env.params.height, contact=jnp.array([True, False]),
-                        footstep=jnp.zeros(2))
+  command = types.Command(cop=jnp.array([0.02, -0.05]), cmp=jnp.array([0.05, -0.05]),
+                          vrp_z=env.robot.height, contact=jnp.array([True, False]),
+                          footstep=jnp.zeros(2), touchdown=jnp.asarray(0.5))
   new = env.step(state, command)
-  p = env.params
+  p = env.robot
   force = push.force(scenario.push, 0.0)[:2]
   com, vel, ldot = lip.lip_step(state.obs.com[:2], state.obs.com_vel[:2], command.cmp,
                                 force, p.omega, p.mass, p.dt)
-  np.testing.assert_allclose(new.metrics["cop"], command.cop, atol=1e-12)
+  np.testing.assert_allclose(new.metrics.cop, command.cop, atol=1e-12)
   np.testing.assert_allclose(new.obs.com[:2], com, atol=1e-12)
   np.testing.assert_allclose(new.obs.com_vel[:2], vel, atol=1e-12)
   np.testing.assert_allclose(new.obs.ldot[:2], ldot, atol=1e-9)
   np.testing.assert_allclose(new.obs.com[2], p.height, atol=1e-15)  # VRP at the CoM height
   # The right foot alone holds the CoP; a foot coming down lands at the footstep.
   far = env.step(state, command._replace(cop=jnp.array([0.0, 0.3]), cmp=jnp.array([0.0, 0.3])))
-  np.testing.assert_allclose(far.metrics["cop"], [0.0, -0.026], atol=1e-12)
-  np.testing.assert_allclose(far.metrics["cmp"], [0.0, 0.024], atol=1e-12)
+  np.testing.assert_allclose(far.metrics.cop, [0.0, -0.026], atol=1e-12)
+  np.testing.assert_allclose(far.metrics.cmp, [0.0, 0.024], atol=1e-12)
   landed = env.step(new, command._replace(contact=jnp.array([True, True]),
                                           footstep=jnp.array([0.3, 0.1])))
   np.testing.assert_allclose(landed.obs.feet[1], [0.3, 0.1])
@@ -75,14 +76,14 @@ def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
 
 def test_time_varying_omega_step_against_rk4():
   """Height moving: the plant's step (κ held per step) against RK4 of Eq. 1, 2 and 6."""
-  env = lip.LipEnv(lip.default_params(dtype=jnp.float64))
-  scenario = lip.quiet_stance(push.push(60.0, 0.5, 0.0, 1.0), dtype=jnp.float64)
+  env = envs.make("lip", dtype="float64")
+  scenario = types.quiet_stance(push.push(60.0, 0.5, 0.0, 1.0), dtype=jnp.float64)
   state = env.reset(jax.random.key(0), scenario._replace(dz=jnp.asarray(-0.04)))
-  command = lip.Command(jnp.array([0.02, 0.0]), jnp.array([0.03, 0.01]), jnp.asarray(0.86),
-                        jnp.array([True, True]), jnp.zeros(2))
+  command = types.Command(jnp.array([0.02, 0.0]), jnp.array([0.03, 0.01]), jnp.asarray(0.86),
+                          jnp.array([True, True]), jnp.zeros(2), jnp.asarray(0.0))
   vrp = np.array([0.03, 0.01, 0.86])
   force = np.asarray(push.force(scenario.push, 0.0))
-  mass = float(env.params.mass)
+  mass = float(env.robot.mass)
 
   def rhs(y):
     x, v = y[:3], y[3:]
@@ -95,7 +96,7 @@ def test_time_varying_omega_step_against_rk4():
   steps = 40
   for _ in range(steps):
     state = env.step(state, command)
-  for _ in range(int(round(steps * float(env.params.dt) / h))):
+  for _ in range(int(round(steps * float(env.robot.dt) / h))):
     k1 = rhs(y)
     k2 = rhs(y + h / 2 * k1)
     k3 = rhs(y + h / 2 * k2)
@@ -107,11 +108,11 @@ def test_time_varying_omega_step_against_rk4():
 
 
 def test_ldot_noise_has_the_configured_std():
-  env = lip.LipEnv(lip.default_params(ldot_noise=(4.0, 2.0, 0.0)))
-  scenario = lip.quiet_stance(push.push(0.0, 0.0))
+  env = envs.make("lip", ldot_noise=(4.0, 2.0, 0.0))
+  scenario = types.quiet_stance(push.push(0.0, 0.0))
   states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(1), 4000), scenario)
-  command = lip.Command(jnp.zeros(2), jnp.zeros(2), env.params.height, jnp.array([True, True]),
-                        jnp.zeros(2))
+  command = types.Command(jnp.zeros(2), jnp.zeros(2), env.robot.height,
+                          jnp.array([True, True]), jnp.zeros(2), jnp.asarray(0.0))
   new = jax.vmap(env.step, (0, None))(states, command)
   std = np.std(np.asarray(new.obs.ldot), axis=0)
   np.testing.assert_allclose(std, [4.0, 2.0, 0.0], rtol=0.06, atol=1e-6)
@@ -132,7 +133,7 @@ def push_sweep():
 def capture_free_bound():
   """The largest +x push (0.25 s) any CMP history can hold without a step, the CMP at the
   limit from the onset: F = m ω² h / (1 − e^{−ωτ}), h = 0.1 m (toe) + 0.05 m (CMP box)."""
-  omega, mass = float(PLANT.omega), float(PLANT.mass)
+  omega, mass = float(PLANT.robot.omega), float(PLANT.robot.mass)
   return mass * omega**2 * 0.15 / (1.0 - np.exp(-omega * 0.25))
 
 
@@ -165,7 +166,7 @@ def test_height_offset_recovers_with_time_varying_omega():
   z = np.asarray(rec.com[:, :, 2])
   assert np.all(np.asarray(out.recovered))
   assert np.all(np.asarray(out.steps) == 0)
-  np.testing.assert_allclose(z[:, -1], float(PLANT.height), atol=2e-3)
+  np.testing.assert_allclose(z[:, -1], float(PLANT.robot.height), atol=2e-3)
   omega = np.sqrt(9.81 / z)
   assert omega.max() - omega.min() > 0.05  # ω did vary
 
@@ -176,7 +177,7 @@ def test_rollout_matches_the_per_scenario_closed_loop():
   horizon = 3.0
   out, _ = rollout.rollout(PLANT, PARAMS, scen, horizon, group=2)
   loop = rollout.ClosedLoop(PLANT, PARAMS)
-  steps = int(round(horizon / float(PLANT.dt)))
+  steps = int(round(horizon / float(PLANT.robot.dt)))
 
   @jax.jit
   def run(scen):
@@ -195,12 +196,12 @@ def test_lateral_push_picks_the_inward_right_step():
 
   Like THOR, which limits angular momentum, a small CMP box and no DOB make it step.
   """
-  plant = lip.default_params(cmp_offset_max=(0.02, 0.02))
+  plant = envs.make("lip", cmp_offset_max=(0.02, 0.02))
   params = PARAMS._replace(dob=PARAMS.dob._replace(k_d=jnp.zeros(3, jnp.float32)))
   both = push.make_schedule([120.0, 110.0], [0.0, np.pi / 2], [0.1, 0.1], [0.25, 0.25])
-  out, _ = rollout.rollout(plant, params, stack([lip.quiet_stance(both)]), 4.0)
+  out, _ = rollout.rollout(plant, params, stack([types.quiet_stance(both)]), 4.0)
   assert bool(out.recovered[0])
-  assert int(out.step_foot[0, 0]) == lip.RIGHT
+  assert int(out.step_foot[0, 0]) == types.RIGHT
   x, y = np.asarray(out.step_pos[0, 0])
   assert x > 0.15 and -0.076 < y < 0.0
 
@@ -212,8 +213,8 @@ def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
   # rejected up front (test_bad_rollout_input).
   out, rec = jax.jit(lambda s: rollout.rollout(PLANT, PARAMS, s, 2.0, record=True))(scen)
   assert not np.any(np.asarray(out.recovered))
-  assert rollout.REASONS[int(out.reason[0])] == "nan"
-  assert rollout.REASONS[int(out.reason[1])] in ("diverged", "step_limit")
+  assert loop.REASONS[int(out.reason[0])] == "nan"
+  assert loop.REASONS[int(out.reason[1])] in ("diverged", "step_limit")
   for name, value in out._asdict().items():
     if name not in ("fall_time", "time_to_rest"):
       assert np.all(np.isfinite(np.asarray(value))), name
@@ -233,11 +234,17 @@ def test_bad_rollout_input():
   nan_com = nan_com._replace(com=nan_com.com.at[1, 0].set(jnp.nan))
   with pytest.raises(ValueError, match=r"com.*NaN.*scenario 1"):
     rollout.rollout(PLANT, PARAMS, nan_com, 1.0)
-  with pytest.raises(TypeError, match="plant"):
+  with pytest.raises(ValueError, match="plant"):
     rollout.rollout("thor", PARAMS, pushes([1.0], [0.0]), 1.0)
   with pytest.raises(ValueError, match="step_min"):
     controller.check_params(PARAMS._replace(step_min=jnp.array([0.0, 0.7])))
   with pytest.raises(ValueError, match="Q"):
     controller.check_params(PARAMS._replace(Q=jnp.array([-1.0, 0.0])))
-  with pytest.raises(ValueError, match="foot_width"):
-    lip.default_params(foot_width=0.0)
+  with pytest.raises(ValueError, match="foot"):
+    envs.make("lip", foot=((0.0, 0.0), (0.1, 0.0), (0.2, 0.0)))
+  with pytest.raises(ValueError, match="mass"):
+    envs.make("lip", mass="59")
+  with pytest.raises(ValueError, match="thor"):
+    envs.make("thor")
+  with pytest.raises(ValueError, match="not a key of the lip plant"):
+    envs.make("lip", impl="warp")

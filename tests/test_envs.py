@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcmjax import dcm, polygon
+from dcmjax import dcm, polygon, types
 from envs import lip, push
 
 
@@ -40,8 +40,8 @@ def test_lip_step_dcm_follows_eq10():
 
 def test_apply_limits():
   foot = jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1))
-  cop, cmp = lip.apply_limits(jnp.array([0.3, 0.0]), jnp.array([0.5, 0.02]), foot,
-                              jnp.array([0.05, 0.05]))
+  cop, cmp = types.apply_limits(jnp.array([0.3, 0.0]), jnp.array([0.5, 0.02]), foot,
+                                jnp.array([0.05, 0.05]))
   np.testing.assert_allclose(cop, [0.1, 0.0], atol=1e-12)
   np.testing.assert_allclose(cmp, [0.15, 0.02], atol=1e-12)
 

@@ -1,4 +1,4 @@
-"""Whole-body momentum control for the MJX humanoid (issue 4).
+"""Whole-body momentum control for the MJX humanoid.
 
 Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
 
@@ -13,16 +13,10 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
    moves the DCM, comes first.
 3. Inverse dynamics (`torques`): accelerations consistent with the floating
    base's dynamics under those forces, with the feet in contact held and a
-   swing foot on its path, then τ.
+   swing foot on its path (`swing_reference`), then τ.
 
-`balance` is the standing loop (PI law with the DOB, no steps); `HumanoidPlant`
-wraps the humanoid and this controller as a plant for `dcmjax.rollout`, so the
-full controller (trigger, step QPs, trajectory) runs on it unchanged.
-
-Pure JAX on `mjx.Data`; units N, N·m, m, rad. Measured on thor_lite:
-tests/test_humanoid_control.py (standing, the DOB) and
-tests/test_humanoid_step.py (the paper's step experiments); the README has
-the figures.
+`envs.humanoid.plant.HumanoidPlant` puts this under the closed loop. Pure JAX
+on `mjx.Data`; units N, N·m, m, rad.
 """
 
 from typing import NamedTuple
@@ -30,10 +24,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
-from mujoco.mjx._src import support
 
-from dcmjax import controller, dcm, polygon, tracking
-from envs import humanoid, lip
+from dcmjax import dcm
+from envs.humanoid import mjx_adapter
 
 
 class WholeBodyGains(NamedTuple):
@@ -126,7 +119,7 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
   acceleration, and stays level.
 
   Args:
-    idx: `envs.humanoid.Indices`; stand_qpos: (nq,) the posture's target.
+    idx: `envs.humanoid.env.Indices`; stand_qpos: (nq,) the posture's target.
   """
   com = d.subtree_com[0]
   corner_ids = idx.corner_sites.reshape(-1)
@@ -138,11 +131,11 @@ def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, act
             - gains.orientation_kd * d.cvel[pelvis, :3])
   f = distribute(force, moment, corners, com, in_contact, gains)
   bodies = jnp.asarray(m.site_bodyid)[corner_ids]
-  jac = jax.vmap(lambda p, b: support.jac(m, d, p, b)[0])(corners, bodies)       # (C, nv, 3)
-  jac_dot = jax.vmap(lambda p, b: support.jac_dot(m, d, p, b)[0])(corners, bodies)
+  jac = jax.vmap(lambda p, b: mjx_adapter.jac(m, d, p, b)[0])(corners, bodies)       # (C, nv, 3)
+  jac_dot = jax.vmap(lambda p, b: mjx_adapter.jac_dot(m, d, p, b))(corners, bodies)
   Jc = jnp.swapaxes(jac, 1, 2).reshape(-1, m.nv)                                # (3C, nv)
   drift = jnp.einsum("cvk,v->ck", jac_dot, d.qvel).reshape(-1)
-  M, h = humanoid.full_m(m, d), d.qfrc_bias
+  M, h = mjx_adapter.full_m(m, d), d.qfrc_bias
   contact = Jc.T @ f.reshape(-1)
   held = jnp.repeat(in_contact, 3).astype(M.dtype)
   dadr = jnp.asarray(idx.dadr)
@@ -173,8 +166,8 @@ def _swing_tasks(m, d, idx, active, swing):
     site = idx.foot_sites[k]
     body = jnp.asarray(m.site_bodyid)[site]
     p = d.site_xpos[site]
-    jacp, jacr = support.jac(m, d, p, body)
-    jdp, _ = support.jac_dot(m, d, p, body)
+    jacp, jacr = mjx_adapter.jac(m, d, p, body)
+    jdp = mjx_adapter.jac_dot(m, d, p, body)
     v = jacp.T @ d.qvel
     want = (acceleration[k] + SWING_KP * (position[k] - p) + SWING_KD * (velocity[k] - v)
             - jdp.T @ d.qvel)
@@ -187,56 +180,10 @@ def _swing_tasks(m, d, idx, active, swing):
   return tasks
 
 
-def balance(env, scenario, pi_gains, dob, horizon, gains: WholeBodyGains | None = None):
-  """Stands `env` (an `envs.humanoid.HumanoidEnv`) through `scenario` under the DCM law.
-
-  The PI law with the DOB (Fig. 2) tracks the DCM at rest over the feet's
-  centre and the CoM's initial height; `torques` realises its momentum rate.
-  Pure and vmappable over scenarios and DOB parameters.
-
-  Returns a dict of per-control-step series (leading axis: steps), each at the
-  step's end unless noted: "t" (s), "com", "com_vel", "xi" (DCM estimate),
-  "xi_ref", "vrp" (commanded over the step), "ldot" (measured),
-  "ldot_commanded", "disturbance" (the DOB's l̇_d), "push" (applied over the
-  step), all (3,); "pelvis_z" () m. "ldot_commanded" is the realisable rate
-  of the distributed contact forces, the DOB's l̇_a.
-  """
-  gains = default_gains() if gains is None else gains
-  idx = env.idx
-  stand = jnp.asarray(env.stand_qpos, jnp.float32)
-  state = env.reset(jax.random.key(0), scenario)
-  height = state.obs.com[2:]
-  steps = int(round(horizon / env.dt))
-  both = jnp.array([True, True])
-
-  def body(carry, _):
-    state, tracker = carry
-    obs = state.obs
-    omega, omega_dot = controller.observed_omega(obs)
-    ref = tracking.DCMRef(jnp.concatenate([0.5 * (obs.feet[0] + obs.feet[1]), height]),
-                          jnp.zeros(3, obs.com.dtype), omega, omega_dot)
-    out, tracker = tracking.track(pi_gains, dob, tracker, obs.com, obs.com_vel, ref, env.mass,
-                                  obs.ldot, env.dt)
-    tau, realised, _ = torques(env.mjx_model, state.data, idx, out.momentum_rate, env.mass,
-                               stand, both, gains)
-    tracker = tracker._replace(commanded=realised)
-    state = env.step(state, tau)
-    new = state.obs
-    omega_new, _ = controller.observed_omega(new)
-    return (state, tracker), {
-        "t": new.t, "com": new.com, "com_vel": new.com_vel,
-        "xi": dcm.dcm(new.com, new.com_vel, omega_new), "xi_ref": ref.xi, "vrp": out.vrp,
-        "ldot": new.ldot, "ldot_commanded": realised, "disturbance": out.disturbance,
-        "push": state.metrics["push"], "pelvis_z": state.data.qpos[2]}
-
-  return jax.lax.scan(body, (state, tracking.init_tracker(state.obs.com.dtype)), None,
-                      length=steps)[1]
-
-
 SWING_HEIGHT = 0.06  # m, the swing foot's apex
 
 
-def _swing_reference(start, target, tau, duration):
+def swing_reference(start, target, tau, duration):
   """Sole position, velocity, acceleration (3,) from `start` to `target` (x-y) over `duration`.
 
   x-y: a minimum-jerk blend; z: 64 h s³(1 − s)³, apex h at mid-swing, level
@@ -254,79 +201,3 @@ def _swing_reference(start, target, tau, duration):
   velocity = jnp.concatenate([delta * db, dz[None]]) / duration
   acceleration = jnp.concatenate([delta * ddb, ddz[None]]) / duration**2
   return position, velocity, acceleration
-
-
-def robot_params(env) -> lip.LipParams:
-  """The controller's view of the humanoid: mass, CoM height, control period, foot, no CMP box."""
-  return lip.LipParams(
-      jnp.float32(env.mass), jnp.float32(env.stand_com_height), jnp.float32(env.dt),
-      jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1), jnp.float32),
-      jnp.zeros(2, jnp.float32), None)
-
-
-@jax.tree_util.register_pytree_node_class
-class HumanoidPlant:
-  """The MJX humanoid with this whole-body controller, as the controller's plant.
-
-  The same interface as `envs.lip.LipEnv`: `robot` (what the controller
-  knows: `robot_params`), `reset(key, scenario)` and `step(state, command)`,
-  so `dcmjax.rollout`, capture maps and tuning run on it unchanged. A step
-  turns the `Command` (CMP and VRP height, contact, footstep, touchdown) into
-  the momentum rate of Eq. 6/8, and `torques` realises it, a foot that is
-  commanded up following `_swing_reference` from where it lifted off to the
-  footstep, landing at `touchdown`.
-
-  State: `envs.humanoid.State`, its metrics with the realised "cop", "cmp" (2,)
-  m (from the distributed contact forces), "realised_rate" (3,) N (the DOB's
-  l̇_a, read by `dcmjax.rollout`) and "qpos"; its info with "support" (the
-  support polygon of the feet in contact), "lift" (2, 2) m and "lift_time"
-  (2,) s of each foot's last lift-off, and "down" (2,) the last commanded
-  contact. A pytree: `gains` are leaves (so `jax.grad` reaches them), `env`
-  is static.
-  """
-
-  def __init__(self, env, gains: WholeBodyGains | None = None):
-    self.env = env
-    self.gains = default_gains() if gains is None else gains
-
-  def tree_flatten(self):
-    return (self.gains,), self.env
-
-  @classmethod
-  def tree_unflatten(cls, env, children):
-    return cls(env, *children)
-
-  @property
-  def robot(self) -> lip.LipParams:
-    return robot_params(self.env)
-
-  def _extend(self, state, metrics, info):
-    obs = state.obs
-    support = lip.support_polygon(self.robot.foot, obs.feet, obs.contact)
-    return state._replace(metrics={**state.metrics, **metrics, "qpos": state.data.qpos},
-                          info={**state.info, **info, "support": support})
-
-  def reset(self, key, scenario: lip.Scenario):
-    state = self.env.reset(key, scenario)
-    zeros = lambda n: jnp.zeros(n, state.obs.com.dtype)
-    return self._extend(state, {"cop": zeros(2), "cmp": zeros(2), "realised_rate": zeros(3)},
-                        {"lift": state.obs.feet, "lift_time": zeros(2), "down": state.obs.contact})
-
-  def step(self, state, command: lip.Command):
-    env, obs = self.env, state.obs
-    omega, omega_dot = controller.observed_omega(obs)
-    vrp = jnp.concatenate([command.cmp, command.vrp_z[None]])
-    rate = dcm.momentum_rate(obs.com, vrp, omega, env.mass, omega_dot)
-    lifting = state.info["down"] & ~command.contact
-    lift = jnp.where(lifting[:, None], obs.feet, state.info["lift"])
-    lift_time = jnp.where(lifting, obs.t, state.info["lift_time"])
-    swing = jax.vmap(_swing_reference, (0, None, 0, 0))(
-        lift, command.footstep, obs.t - lift_time,
-        jnp.maximum(command.touchdown - lift_time, env.dt))
-    tau, realised, cop = torques(env.mjx_model, state.data, env.idx, rate, env.mass,
-                                 jnp.asarray(env.stand_qpos, obs.com.dtype), command.contact,
-                                 self.gains, swing)
-    new = env.step(state, tau)
-    cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
-    return self._extend(new, {"cop": cop, "cmp": cmp, "realised_rate": realised},
-                        {"lift": lift, "lift_time": lift_time, "down": command.contact})

@@ -1,11 +1,12 @@
-"""The MJX humanoid plant (issue 4, first part): the LIP's interface on full-body physics.
+"""The MJX humanoid's physics: the observation of the reduced-order model on full-body dynamics.
 
-`HumanoidEnv(model)`: `reset(key, scenario) -> State` and `step(state,
-torques) -> State`, pure and vmappable, with `State.data` the `mjx.Data`. The
-observation is the reduced-order model's (`envs.lip.Observation`): the
-whole-body CoM and its velocity, the two foot reference points (sole centres,
-x-y; right then left, as in `envs.lip`), contact flags and the measured
-momentum rate, so the same controller reads both plants.
+`HumanoidEnv(model)`: `reset(key, scenario) -> PhysicsState` and
+`step(state, torques) -> PhysicsState`, pure and vmappable, with
+`PhysicsState.data` the `mjx.Data`. The observation is the controller's
+(`dcmjax.types.Observation`): the whole-body CoM and its velocity, the two
+foot reference points (sole centres, x-y; right then left), contact flags and
+the measured momentum rate. `envs.humanoid.plant` puts the whole-body
+controller on top, as a plant of the `envs.base` interface.
 
 Pushes from the same `envs.push` schedule act on the pelvis through
 `xfrc_applied`. The measured momentum rate is m (v_com(t) − v_com(t − h))/h
@@ -17,34 +18,28 @@ balances only through its joint torques: nothing writes qpos or qvel after
 Units: m, s, kg, N, N·m. One control step is `substeps` physics steps of the
 model's timestep with the torques held.
 
-`differentiable=True` (issue 4 §9) steps a copy of the model with
-`opt.iterations = 1`, so that `jax.grad` runs through `mjx.step`. MJX's
-constraint solver (`mujoco.mjx._src.solver.solve`) makes exactly one Newton
-step when `m.opt.iterations == 1`, a Python test at trace time, and otherwise
-iterates in a `jax.lax.while_loop`, which reverse mode cannot differentiate.
-Its line search is a `scan` of `opt.ls_iterations` steps with a `cond` that
-turns the rest into no-ops once converged, so it differentiates as it is and
-`ls_iterations` stays the model's. The cost: each physics step makes one
-Newton step from the warm start (the last step's accelerations), not up to the
-model's 4. While the set of loaded contact rows stays the same the solver's
-cost is one quadratic, which that step solves. On thor_lite under
-`dcmjax.wholebody.balance` (float32, 1.5 s, a forward pelvis push of 0.25 s)
-the largest CoM difference from the default is 0 (the same rollout, bit for
-bit) at 40 N, 7 µm at 60 N and 0.4 mm at 100 N (ξ: 0, 0.2 mm, 1 cm). Under
-150 N, when the robot falls, the two rollouts diverge. Reverse mode also costs
-compile time: about 2 minutes on 2 CPU cores (tests/test_humanoid_grad.py).
+`differentiable=True` steps a copy of the model with `opt.iterations = 1`, so
+that `jax.grad` runs through `mjx.step`: with one iteration MJX's constraint
+solver makes exactly one Newton step and no `while_loop`
+(`envs.humanoid.mjx_adapter` says where). Its line search is a `scan` of
+`opt.ls_iterations` steps with a `cond` that turns the rest into no-ops once
+converged, so it differentiates as it is and `ls_iterations` stays the
+model's. The cost: each physics step makes one Newton step from the warm start
+(the last step's accelerations), not up to the model's 4. While the set of
+loaded contact rows stays the same the solver's cost is one quadratic, which
+that step solves.
 
-`impl="warp"` (issue 6) steps the physics with MJX-Warp (MuJoCo Warp through
-MJX's FFI; needs `warp-lang`, forward only, not differentiable) instead of
-MJX-JAX. The `mjx.Data` keeps the fields the controller reads (positions,
-Jacobian rows `cdof`, `cvel`, `qfrc_bias`), with two differences that
-`full_m` and `_refresh` absorb: Warp stores the mass matrix in MuJoCo's
-sparse layout, and has no `com_vel`, which is computed here by MJX-JAX's
-(it reads only the model's tree, `cdof` and `qvel`). MJX-Warp allocates one
-contact buffer for every robot stepped together (a vmap's batch is its
-worlds): `worlds` sizes it, at MuJoCo Warp's per-world default times
-`worlds`, and `dcmjax.rollout` refuses a larger batch. A smaller buffer would
-overflow and drop contacts, with only a printed warning.
+`impl="warp"` steps the physics with MJX-Warp (MuJoCo Warp through MJX's FFI;
+needs `warp-lang`, forward only, not differentiable) instead of MJX-JAX. The
+`mjx.Data` keeps the fields the controller reads (positions, Jacobian rows
+`cdof`, `cvel`, `qfrc_bias`), with two differences that `mjx_adapter.full_m`
+and `_refresh` absorb: Warp stores the mass matrix in MuJoCo's sparse layout,
+and has no `com_vel`, which is computed here by MJX-JAX's (it reads only the
+model's tree, `cdof` and `qvel`). MJX-Warp allocates one contact buffer for
+every robot stepped together (a vmap's batch is its worlds): `worlds` sizes
+it, at MuJoCo Warp's per-world default times `worlds`, and the plant's
+`max_batch` refuses a larger batch. A smaller buffer would overflow and drop
+contacts, with only a printed warning.
 """
 
 import copy
@@ -56,16 +51,19 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import humanoid_model, lip, push as push_lib
+from dcmjax.types import Observation, Scenario
+from envs import push as push_lib
+from envs.humanoid import mjx_adapter
+from envs.humanoid import model as humanoid_model
 
 
-class State(NamedTuple):
+class PhysicsState(NamedTuple):
   data: mjx.Data
-  obs: lip.Observation
+  obs: Observation
   push: push_lib.PushSchedule
   key: jax.Array
-  metrics: dict       # "push" (3,) N applied over the last step
-  info: dict          # "momentum" (3,) kg·m/s, m v_com at the end of the last step
+  force: jax.Array     # (3,) N, the push applied over the last step
+  momentum: jax.Array  # (3,) kg·m/s, m v_com at the end of the last step
 
 
 class Indices(NamedTuple):
@@ -103,21 +101,6 @@ def com_state(m: mjx.Model, d: mjx.Data):
   return com, jnp.sum(mass[:, None] * vel, axis=0) / jnp.sum(mass)
 
 
-def full_m(m: mjx.Model, d: mjx.Data):
-  """The dense (nv, nv) joint-space inertia M from either implementation's data.
-
-  MJX-JAX holds it dense for small models; MJX-Warp (and MJX-JAX for large
-  ones) hold MuJoCo's sparse lower triangle (nM,), `M_rownnz` entries a row
-  at columns `M_colind`, which is scattered here into both triangles.
-  """
-  M = d._impl.M
-  if M.shape == (m.nv, m.nv):
-    return M
-  rows = np.repeat(np.arange(m.nv), np.asarray(m.M_rownnz))
-  lower = jnp.zeros((m.nv, m.nv), M.dtype).at[rows, np.asarray(m.M_colind)].set(M.reshape(-1))
-  return lower + jnp.tril(lower, -1).T
-
-
 def _contact(d: mjx.Data, corner_sites):
   """(2,) bool: a foot is in contact when one of its corners is within 2 mm of the floor."""
   z = d.site_xpos[corner_sites.reshape(-1), 2].reshape(2, -1)
@@ -125,18 +108,6 @@ def _contact(d: mjx.Data, corner_sites):
 
 
 IMPLS = ("jax", "warp")
-
-
-def _quiet_iteration_limits(mjx_model):
-  """MJX-Warp's model without its per-step warnings that the constraint solver or its
-  line search reached the model's iteration limit (tens of thousands of lines a sweep):
-  MJX-JAX runs the same fixed iterations silently. Overflows, which drop contacts or
-  constraints, still warn."""
-  import mujoco.mjx.third_party.mujoco_warp as mjw
-  limits = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
-  impl = mjx_model.opt._impl
-  return mjx_model.replace(opt=mjx_model.opt.replace(
-      _impl=impl.replace(warn_overflow=int(impl.warn_overflow) & ~limits)))
 
 
 class HumanoidEnv:
@@ -178,8 +149,8 @@ class HumanoidEnv:
     self.impl, self.worlds = impl, worlds
     self.mjx_model = mjx.put_model(self.model, impl=impl)
     if impl == "warp":  # MuJoCo Warp's per-world default, for all worlds
-      self._naconmax = worlds * int(mjx.make_data(self.model, impl="warp")._impl.naconmax)
-      self.mjx_model = _quiet_iteration_limits(self.mjx_model)
+      self._naconmax = worlds * mjx_adapter.warp_contacts_per_world(self.model)
+      self.mjx_model = mjx_adapter.quiet_iteration_limits(self.mjx_model)
     # com_vel's model: MJX-Warp has no com_vel (see the module docstring).
     self._jax_model = self.mjx_model if impl == "jax" else mjx.put_model(self.model)
     self.mass = float(self.model.body_subtreemass[0])
@@ -189,6 +160,9 @@ class HumanoidEnv:
     mujoco.mj_forward(self.model, stand)
     self.stand_qpos = np.array(stand.qpos)
     self.stand_com_height = float(stand.subtree_com[0, 2])
+    # (4, 2) the right sole's corners about its sole centre, m: the controller's foot.
+    self.foot = np.round(stand.site_xpos[self.idx.corner_sites[0], :2]
+                         - stand.site_xpos[self.idx.foot_sites[0], :2], 6)
 
   def __eq__(self, other):
     return isinstance(other, HumanoidEnv) and self._key == other._key
@@ -211,9 +185,9 @@ class HumanoidEnv:
     m, idx = self.mjx_model, self.idx
     com, vel = com_state(m, d)
     feet = d.site_xpos[idx.foot_sites, :2]
-    return lip.Observation(t, com, vel, feet, _contact(d, idx.corner_sites), ldot)
+    return Observation(t, com, vel, feet, _contact(d, idx.corner_sites), ldot)
 
-  def reset(self, key, scenario: lip.Scenario) -> State:
+  def reset(self, key, scenario: Scenario) -> PhysicsState:
     """The stand keyframe; the scenario gives the pushes (feet and CoM come from the model)."""
     m = self.mjx_model
     if self.impl == "warp":
@@ -224,10 +198,10 @@ class HumanoidEnv:
     d = mjx.forward(m, d)
     dtype = d.qpos.dtype
     obs = self._observe(d, jnp.zeros((), dtype), jnp.zeros(3, dtype))
-    return State(d, obs, jax.tree.map(lambda x: jnp.asarray(x, dtype), scenario.push), key,
-                 {"push": jnp.zeros(3, dtype)}, {"momentum": self.mass * obs.com_vel})
+    return PhysicsState(d, obs, jax.tree.map(lambda x: jnp.asarray(x, dtype), scenario.push), key,
+                        jnp.zeros(3, dtype), self.mass * obs.com_vel)
 
-  def step(self, state: State, torques) -> State:
+  def step(self, state: PhysicsState, torques) -> PhysicsState:
     """Holds the (12,) leg torques (N·m, spec order, clipped to the actuator limits)."""
     m, idx = self.mjx_model, self.idx
     force = push_lib.force(state.push, state.obs.t)
@@ -238,6 +212,6 @@ class HumanoidEnv:
     d = self._refresh(d)
     _, vel = com_state(m, d)
     momentum = self.mass * vel
-    ldot = (momentum - state.info["momentum"]) / self.dt
+    ldot = (momentum - state.momentum) / self.dt
     obs = self._observe(d, state.obs.t + self.dt, ldot)
-    return State(d, obs, state.push, state.key, {"push": force}, {"momentum": momentum})
+    return PhysicsState(d, obs, state.push, state.key, force, momentum)

@@ -1,0 +1,119 @@
+"""The controller's config: the paper's defaults, by name, and their conversion.
+
+`ControllerConfig` holds every `controller.ControllerParams` field as plain
+JSON values (numbers and lists of numbers, the PI gains and the DOB as
+objects), with the defaults of `controller.default_params` (the paper's
+gains, weights and trigger; the rest ours), so the values are written once.
+The subcommands' configs (`capture.CaptureConfig`, `simulate.SimulateConfig`)
+extend it, so the same keys mean the same thing everywhere, and `--config
+FILE.json` and `--gains FILE` set them. `to_params` converts and validates
+(a ValueError names the key), `with_gains` applies a gains.json from
+`dcmjax tune`.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dcmjax import controller, tracking, trajectory
+
+
+def _plain(x):
+  """An array as the shortest float (or list of them) that reads back to the same float32."""
+  a = np.asarray(x, np.float32)
+  if a.ndim == 0:
+    return float(str(a))
+  return [float(str(v)) for v in a]
+
+
+_PAPER = controller.default_params(jnp.float32)
+
+
+def _tree(t):
+  return {k: _plain(v) for k, v in t._asdict().items() if v is not None}
+
+
+@dataclasses.dataclass
+class ControllerConfig:
+  """The controller's keys (units and meaning as the `ControllerParams` fields)."""
+  gains: dict = dataclasses.field(default_factory=lambda: _tree(_PAPER.gains))
+  # k_xi (3,) 1/s, k_int (3,) 1/s², integral_limit (3,) m·s (Eq. 5)
+  dob: dict = dataclasses.field(default_factory=lambda: _tree(_PAPER.dob))
+  # cutoff Hz, deadband (3,) N, k_d (3,) (Eq. 7-9)
+  Q: tuple = tuple(_plain(_PAPER.Q))           # Eq. 12 weights, per axis
+  R: tuple = tuple(_plain(_PAPER.R))
+  C: tuple = tuple(_plain(_PAPER.C))
+  trigger_margin: float = _plain(_PAPER.trigger_margin)  # m, DCM outside the support polygon
+  step_min: tuple = tuple(_plain(_PAPER.step_min))  # m, footstep − stance, right foot as stance
+  step_max: tuple = tuple(_plain(_PAPER.step_max))
+  swing: float = _plain(_PAPER.timing.swing)                  # s
+  double_support: float = _plain(_PAPER.timing.double_support)  # s
+  final_double_support: float = _plain(_PAPER.timing.final_double_support)  # s
+  preview: float = _plain(_PAPER.preview)            # share of the DOB estimate the QP previews
+  plan_margin: float = _plain(_PAPER.plan_margin)    # m, CMP box headroom left by the QP
+  replan_until: float = _plain(_PAPER.replan_until)  # s of a swing left when replanning stops
+  max_steps: int = 2                                 # steps a rollout may take
+  replan: bool | None = None  # re-solve the footstep during the swing; None: the plant's
+                              #   default (on for the humanoid, off for the reduced-order model)
+
+
+CONTROLLER_KEYS = tuple(f.name for f in dataclasses.fields(ControllerConfig))
+
+
+def to_params(config: ControllerConfig) -> controller.ControllerParams:
+  """The config's `ControllerParams` (float32); ValueError naming a bad key."""
+  f = lambda x: jnp.asarray(x, jnp.float32)
+  fields = {}
+  for name, cls in (("gains", tracking.PIGains), ("dob", tracking.DOBParams)):
+    value = getattr(config, name)
+    if not isinstance(value, dict):
+      raise ValueError(f"{name}: expected an object with keys {', '.join(cls._fields)}")
+    required = [k for k in cls._fields if k not in cls._field_defaults]
+    missing = [k for k in required if k not in value]
+    unknown = [k for k in value if k not in cls._fields]
+    if missing or unknown:
+      raise ValueError(f"{name}: " + (f"missing {', '.join(missing)}" if missing else
+                                      f"unknown key {unknown[0]!r}")
+                       + f" (keys: {', '.join(cls._fields)})")
+    fields[name] = cls(**{k: f(v) for k, v in value.items()})
+  try:
+    params = controller.ControllerParams(
+        **fields, Q=f(config.Q), R=f(config.R), C=f(config.C), step_min=f(config.step_min),
+        step_max=f(config.step_max), trigger_margin=f(config.trigger_margin),
+        timing=trajectory.StepTiming(f(config.swing), f(config.double_support),
+                                     f(config.final_double_support)),
+        preview=f(config.preview), plan_margin=f(config.plan_margin),
+        replan_until=f(config.replan_until))
+  except (TypeError, ValueError) as e:
+    raise ValueError(f"controller config: not numbers ({e})") from None
+  reference = controller.default_params()
+  for (name, leaf), (_, ref) in zip(_paths(params), _paths(reference)):
+    if np.shape(leaf) != np.shape(ref):
+      raise ValueError(f"{name}: expected shape {np.shape(ref)}, got {np.shape(leaf)}")
+  controller.check_params(params)
+  if not (isinstance(config.max_steps, int) and not isinstance(config.max_steps, bool)
+          and config.max_steps >= 1):
+    raise ValueError(f"max_steps: expected an integer ≥ 1, got {config.max_steps!r}")
+  if config.replan is not None and not isinstance(config.replan, bool):
+    raise ValueError(f"replan: expected true, false or null, got {config.replan!r}")
+  return params
+
+
+def _paths(tree):
+  return [(jax.tree_util.keystr(p).strip("."), leaf)
+          for p, leaf in jax.tree_util.tree_leaves_with_path(tree)]
+
+
+def with_gains(config, path: str):
+  """`config` (a `ControllerConfig` or one that extends it) with the values of a
+  gains.json (`dcmjax tune`'s; `tune.load_gains` reads it) in its keys gains, dob, Q, R,
+  C and trigger_margin, so that what ran is what the config records."""
+  from dcmjax.tune.params import load_gains
+
+  params = load_gains(path, to_params(config))
+  return dataclasses.replace(config, gains=_tree(params.gains), dob=_tree(params.dob),
+                             Q=tuple(_plain(params.Q)), R=tuple(_plain(params.R)),
+                             C=tuple(_plain(params.C)),
+                             trigger_margin=_plain(params.trigger_margin))

@@ -1,0 +1,200 @@
+"""The tuning loss: the closed loop's record over a batch of pushes, and its derivatives.
+
+The rollout is the closed loop's own step (`dcmjax.loop.step`) scanned over
+the horizon, with the step QPs dispatched by `loop.masked` (the whole batch's
+QPs under one `lax.cond`, taken at the control steps where some scenario asks
+for a step, kept where it asked), which reverse mode differentiates; its
+outcome equals `rollout.rollout`'s. The loss reads the step's `Record`.
+
+The loss: the mean over the B scenarios of Σ_i w_i J_i, with, per scenario
+over the horizon T (means over its N = T/dt control steps; x-y throughout):
+
+  J_dcm  = (1/T)∫ |ξ_r − ξ|² dt           m²  DCM tracking error (Eq. 5's error),
+                                              w = 1e4 /m² (so cm²);
+  J_vrp  = (1/T)∫ |l̇_a / (m g)|² dt       1   effort: the horizontal momentum rate
+                                              the plant realised (the commanded
+                                              l̇_r = mω²(x − r_vrp) of Eq. 6 within
+                                              its limits), in body weights; w = 10;
+  J_cop  = (1/T)∫ |r_cmp − r_cop|² dt      m²  CoP effort: the realised CMP's offset
+                                              from the CoP, the torque about the CoM
+                                              (Eq. 4: [τ_y, −τ_x]/(mg)); w = 1e4 /m²;
+  J_step = Σ_k |p_k − p_k⁻|²               m²  step length: each footstep p_k against
+                                              where that foot stood; w = 10 /m²;
+  J_fall = (1/T)∫ s·softplus((d − b)/s) dt  m   falling surrogate: d the DCM's distance
+                                              outside the support polygon, b = 0.3 m
+                                              the capture bound (a recovering step
+                                              keeps d about below it), s = 0.02 m;
+                                              w = 100 /m.
+
+After a fall (`dcmjax.loop.fall_reason`) J_dcm, J_vrp and J_cop stop
+accumulating and d stays at its last value for the rest of the horizon (the
+fallen robot is frozen), so a fall costs about (1 − b)·w per unit of the
+horizon left. `Weights` holds the weights, `LossConfig` b and s. The DOB's
+deadband is smoothed (`tracking.dob_estimate`, width `smoothing`, 1 N)
+inside the loss.
+
+Gradients. The loss is piecewise smooth in the gains: the discrete events
+(the step trigger's control step, the QP's choice of stance foot, the fall's
+control step) are piecewise constant in them, and `jax.grad` gives the
+derivative within a piece, the pathwise one. `loss_and_grad` computes the
+same derivative in forward mode (one rollout carrying the ~20 tangents),
+whose program compiles in about a third of reverse mode's time. The trigger
+margin enters only the trigger's comparison, so its gradient is zero; yet it
+is the loss's strongest lever (it decides whether and when to step), so
+`dcmjax.tune.optimise.fit` searches it without derivatives.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from dcmjax import controller, dcm, loop, polygon, rollout
+from dcmjax.tune.params import Gains, as_gains, from_controller, to_controller
+from dcmjax.tune.problem import Problem, Terms, Weights, make_problem, model_defaults
+
+
+def _excursion(xi, support):
+  """The DCM's distance outside the support polygon, m (0 inside), with finite gradients."""
+  offset = xi - polygon.project(xi, support)
+  d2 = jnp.sum(offset**2)
+  return jnp.where(d2 > 0, jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), 0.0)
+
+
+def _step_lengths(feet, step_foot, step_pos):
+  """Σ_k |p_k − p_k⁻|², m²: each logged footstep against where its foot stood."""
+  total = jnp.zeros((), step_pos.dtype)
+  for k in range(step_foot.shape[0]):
+    foot, valid = step_foot[k], step_foot[k] >= 0
+    before = jnp.where(foot == 1, feet[1], feet[0])
+    total = total + jnp.where(valid, jnp.sum((step_pos[k] - before) ** 2), 0.0)
+    feet = jnp.where(((jnp.arange(2) == foot) & valid)[:, None], step_pos[k], feet)
+  return total
+
+
+def _simulate(problem: Problem, params: controller.ControllerParams):
+  """(Terms, loop.Outcome), each with leading axis B (the module docstring)."""
+  plant, config = problem.plant, problem.config
+  robot = plant.robot
+  weight = 1.0 / (robot.mass * dcm.GRAVITY)
+  state = loop.init(plant, params, problem.keys, problem.scenarios, problem.max_steps)
+  feet0 = state.plant.obs.feet  # the plant's (the humanoid's come from its model)
+  zero = jnp.zeros(problem.keys.shape, robot.mass.dtype)
+
+  def body(carry, _):
+    state, acc = carry
+    state, rec = loop.step(plant, params, state, loop.masked, problem.replan)
+    alive = ~rec.fell  # the effort and error terms stop at a fall; the fall term goes on
+    sq = lambda x: jnp.where(alive, jnp.sum(x[:, :2] ** 2, axis=-1), 0.0)
+    d = jax.vmap(_excursion)(rec.xi[:, :2], rec.support)
+    s = config.fall_width
+    acc = Terms(dcm=acc.dcm + sq(rec.xi_ref - rec.xi),
+                vrp=acc.vrp + sq(rec.realised_rate * weight),
+                cop=acc.cop + sq(rec.cmp - rec.cop), step=acc.step,
+                fall=acc.fall + s * jax.nn.softplus((d - config.fall_bound) / s))
+    return (state, acc), None
+
+  if problem.remat:
+    body = jax.checkpoint(body, prevent_cse=False)
+  # Every float carry tied to the parameters by adding exact zeros: jvp and vmap
+  # then find their fixed points over the scan's carry (which carries have
+  # tangents, which are batched) at the first pass, which halves the tracing.
+  anchor = 0.0 * sum(jnp.sum(x) for x in jax.tree.leaves(params)
+                     if jnp.issubdtype(x.dtype, jnp.floating))
+  floating = lambda x: jnp.issubdtype(x.dtype, jnp.floating)
+  init = jax.tree.map(lambda x: x + anchor.astype(x.dtype) if floating(x) else x,
+                      (state, Terms(zero, zero, zero, zero, zero)))
+  (state, acc), _ = jax.lax.scan(body, init, None, length=problem.steps)
+  ctrl = state.controller
+  steps = problem.steps
+  terms = Terms(acc.dcm / steps, acc.vrp / steps, acc.cop / steps,
+                jax.vmap(_step_lengths)(feet0, ctrl.step_foot, ctrl.step_pos),
+                acc.fall / steps)
+  return terms, loop.outcome(state)
+
+
+@jax.jit
+def _simulate_jit(problem, params):
+  return _simulate(problem, params)
+
+
+def simulate(problem: Problem, params: controller.ControllerParams):
+  """(Terms, loop.Outcome) of whole `ControllerParams` (no smoothing added)."""
+  with problem.plant.scope():
+    return _simulate_jit(problem, rollout.cast(params, problem.dtype))
+
+
+def evaluate(problem: Problem, gains):
+  """(Terms, loop.Outcome) of the tuned parameters `gains` (a `Gains` or the dict of
+  gains.json), the deadband smoothed as in the loss."""
+  gains = as_gains(gains, problem.base)
+  return simulate(problem, to_controller(problem.base, gains, problem.smoothing))
+
+
+def total(weights: Weights, terms: Terms):
+  """Σ_i w_i mean(J_i): the loss from per-scenario terms."""
+  return sum(w * jnp.mean(t) for w, t in zip(weights, terms))
+
+
+def objective(problem: Problem, gains) -> jax.Array:
+  """The loss (the module docstring) of `gains` on the problem's scenarios; a scalar."""
+  return total(problem.weights, evaluate(problem, gains)[0])
+
+
+@jax.jit
+def _derivatives(problem: Problem, gains: Gains, directions):
+  """(loss, (D,) its derivatives along the rows of `directions` (D, P) in the flat natural
+  parameters, Terms, Outcome): forward mode, D tangents carried through one rollout."""
+  flat, unravel = ravel_pytree(gains)
+
+  def loss(x):
+    terms, outcome = _simulate(problem, to_controller(problem.base, unravel(x),
+                                                      problem.smoothing))
+    return total(problem.weights, terms), (terms, outcome)
+
+  def along(v):
+    return jax.jvp(loss, (flat,), (v,), has_aux=True)
+
+  value, slopes, aux = jax.vmap(along, out_axes=(None, 0, None))(directions)
+  return value, slopes, *aux
+
+
+def loss_and_grad(problem: Problem, gains, free=None):
+  """(loss, ∂loss/∂gains as a `Gains`, Terms, Outcome) by forward mode, over the entries of
+  the flat parameter vector where `free` ((P,) bool; default all), zero elsewhere.
+
+  The same derivative as `jax.grad(objective)` (reverse mode), from a program that
+  compiles about 3x faster on CPU (it has no transposed rollout), at about the same
+  run time for the ~20 parameters here.
+  """
+  with problem.plant.scope():
+    gains = rollout.cast(as_gains(gains, problem.base), problem.dtype)
+    flat, unravel = ravel_pytree(gains)
+    free = np.ones(flat.size, bool) if free is None else np.asarray(free, bool)
+    directions = jnp.asarray(np.eye(flat.size)[free], flat.dtype)
+    # Forward mode needs no checkpoints.
+    value, slopes, terms, outcome = _derivatives(dataclasses.replace(problem, remat=False),
+                                                 gains, directions)
+    grad = jnp.zeros_like(flat).at[np.flatnonzero(free)].set(slopes)
+    return value, unravel(grad), terms, outcome
+
+
+def terms_at(problem: Problem, gains, free):
+  """(Terms, Outcome) of `gains`, from the cheaper program to have (`DEFAULTS`'s
+  "forward_search"): the forward loss (`evaluate`) where it compiles in seconds, else
+  that of `loss_and_grad(problem, ·, free)`, the gradient discarded."""
+  if model_defaults(problem.model)["forward_search"]:
+    return evaluate(problem, gains)
+  return loss_and_grad(problem, gains, free)[2:]
+
+
+def make_loss(model: str = "lip", **options):
+  """(loss, params0): `loss(params)` the scalar loss of a `Gains` pytree in natural units,
+  `params0` the paper's gains. Options: `make_problem`'s (defaults `DEFAULTS`: the
+  reduced-order model 24 seeded training pushes over 2.5 s, the humanoid 4 over 0.75 s
+  on the differentiable MJX configuration; float32). The humanoid's loss runs with x64
+  off whatever the caller's setting."""
+  problem = make_problem(model, **options)
+  return lambda gains: objective(problem, gains), from_controller(problem.base)

@@ -1,0 +1,157 @@
+"""The MJX humanoid under its whole-body controller, as a plant of the `envs.base` interface.
+
+A step turns the controller's `Command` (CMP and VRP height, contact,
+footstep, touchdown) into the momentum rate of Eq. 6/8, and
+`wholebody.torques` realises it; a foot commanded up follows
+`wholebody.swing_reference` from where it lifted off to the footstep, landing
+at `touchdown`. The realised CoP, CMP and momentum rate are those of the
+distributed contact forces.
+
+`robot` is read off the model: its mass, the CoM height at the stand
+keyframe, the control period, the right foot's sole corners about its sole
+centre, and no CMP box (the legs alone make no centroidal moment the
+controller may plan with).
+"""
+
+import importlib.util
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from dcmjax import dcm
+from dcmjax.types import Command, Robot, Scenario, support_polygon
+from envs.base import Info, Metrics, State
+from envs.humanoid import model as humanoid_model
+from envs.humanoid import wholebody
+from envs.humanoid.env import IMPLS, HumanoidEnv, PhysicsState
+
+
+class HumanoidData(NamedTuple):
+  physics: PhysicsState
+  lift: jax.Array       # (2, 2) m, each foot's position at its last lift-off
+  lift_time: jax.Array  # (2,) s, the time of it
+  down: jax.Array       # (2,) bool, the last commanded contact
+
+
+@jax.tree_util.register_pytree_node_class
+class HumanoidPlant:
+  """See the module docstring. A pytree: `gains` are leaves (so `jax.grad` reaches them),
+  `env` is static (equal envs share compiled programs)."""
+
+  name = "humanoid"
+  replan = True              # the footstep re-solved during the swing (see controller)
+  sets_initial_state = False  # it starts from its stand keyframe; a scenario gives the pushes
+
+  def __init__(self, env: HumanoidEnv, gains: wholebody.WholeBodyGains | None = None):
+    self.env = env
+    self.gains = wholebody.default_gains() if gains is None else gains
+
+  def tree_flatten(self):
+    return (self.gains,), self.env
+
+  @classmethod
+  def tree_unflatten(cls, env, children):
+    return cls(env, *children)
+
+  @property
+  def max_batch(self):
+    return self.env.worlds
+
+  @property
+  def config(self) -> dict:
+    """The keys it was made with (`make`)."""
+    env = self.env
+    return dict(impl=env.impl, max_batch=env.worlds, differentiable=env.differentiable,
+                substeps=env.substeps)
+
+  @property
+  def render_model(self) -> mujoco.MjModel:
+    return self.env.model
+
+  def scope(self):
+    """MJX runs in float32: its programs run with x64 off, whatever the caller's setting."""
+    return jax.enable_x64(False)
+
+  @property
+  def robot(self) -> Robot:
+    env = self.env
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    return Robot(f(env.mass), f(env.stand_com_height), f(env.dt), f(env.foot),
+                 jnp.zeros(2, jnp.float32))
+
+  def configuration(self, state: State):
+    """(nq,) qpos."""
+    return state.data.physics.data.qpos
+
+  def _state(self, physics, metrics, lift, lift_time, down) -> State:
+    obs = physics.obs
+    return State(HumanoidData(physics, lift, lift_time, down), obs, metrics,
+                 Info(support_polygon(self.robot.foot, obs.feet, obs.contact)))
+
+  def reset(self, key, scenario: Scenario) -> State:
+    physics = self.env.reset(key, scenario)
+    obs = physics.obs
+    zeros = lambda n: jnp.zeros(n, obs.com.dtype)
+    return self._state(physics, Metrics(zeros(2), zeros(2), zeros(3), zeros(3)), obs.feet,
+                       zeros(2), obs.contact)
+
+  def step(self, state: State, command: Command) -> State:
+    env, obs, data = self.env, state.obs, state.data
+    omega, omega_dot = dcm.omega_from_height(obs.com[2], obs.com_vel[2])
+    vrp = jnp.concatenate([command.cmp, command.vrp_z[None]])
+    rate = dcm.momentum_rate(obs.com, vrp, omega, env.mass, omega_dot)
+    lifting = data.down & ~command.contact
+    lift = jnp.where(lifting[:, None], obs.feet, data.lift)
+    lift_time = jnp.where(lifting, obs.t, data.lift_time)
+    swing = jax.vmap(wholebody.swing_reference, (0, None, 0, 0))(
+        lift, command.footstep, obs.t - lift_time,
+        jnp.maximum(command.touchdown - lift_time, env.dt))
+    tau, realised, cop = wholebody.torques(
+        env.mjx_model, data.physics.data, env.idx, rate, env.mass,
+        jnp.asarray(env.stand_qpos, obs.com.dtype), command.contact, self.gains, swing)
+    physics = env.step(data.physics, tau)
+    cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
+    return self._state(physics, Metrics(cop, cmp, physics.force, realised), lift, lift_time,
+                       command.contact)
+
+
+# The faster MJX implementation of the full stack on one GPU (benchmarks/RESULTS.md: on an
+# H100, MJX-Warp 1.8e6 env-steps/s at batch 32 768 against MJX-JAX's 1.08e6).
+GPU_IMPL = "warp"
+
+
+def default_impl() -> str:
+  """MJX-JAX on a CPU; `GPU_IMPL` on a GPU (MJX-JAX there too without warp-lang)."""
+  if jax.default_backend() == "gpu" and importlib.util.find_spec("warp") is not None:
+    return GPU_IMPL
+  return "jax"
+
+
+def default_config() -> dict:
+  """The bundled thor_lite, the model's own constraint solver, 2 physics steps a control
+  step, MJX-JAX on a CPU (`default_impl`)."""
+  return dict(impl=None, max_batch=None, differentiable=False, substeps=2, model=None,
+              spec=humanoid_model.THOR_LITE_SPEC, gains=None)
+
+
+def make(impl, max_batch, differentiable, substeps, model, spec, gains) -> HumanoidPlant:
+  """A `HumanoidPlant` on `HumanoidEnv` (float32, built with x64 off); ValueError names a
+  bad key.
+
+  impl: "jax" (MJX-JAX), "warp" (MJX-Warp, needs warp-lang) or None (`default_impl`);
+  max_batch: MJX-Warp's most robots stepped together, which size its contact buffer
+  (default 1024); differentiable: one constraint-solver iteration per physics step, so
+  that reverse mode runs through it; model: a `mujoco.MjModel` or an MJCF path (None:
+  thor_lite), named by `spec`.
+  """
+  impl = default_impl() if impl is None else impl
+  if impl not in IMPLS:
+    raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
+  if isinstance(model, str):
+    model = humanoid_model.load_model(model)
+  with jax.enable_x64(False):
+    env = HumanoidEnv(model, spec, substeps=substeps, differentiable=bool(differentiable),
+                      impl=impl, worlds=max_batch if impl == "warp" else None)
+    return HumanoidPlant(env, gains)
