@@ -44,15 +44,17 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import time
+import zipfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import envs
-from dcmjax import capturability, dcm, polygon, rollout
+from dcmjax import capturability, dcm, inputs, polygon, rollout
 from dcmjax import config as config_lib
 from dcmjax.types import Scenario, quiet_stance
 from envs import push as push_lib
@@ -76,10 +78,10 @@ class CaptureConfig(config_lib.ControllerConfig):
   # plant's (`PLANT_KEYS`).
   omega: float | None = None          # 1/s; sets the CoM height g/ω²
   mass: float | None = None           # kg
-  stance: tuple | None = None         # the stance (right) foot's reference point
-  corners: tuple | None = None        # its corners, CCW
-  other_foot_corners: tuple | None = None
-  cmp_offset_max: tuple | None = None  # m, per axis
+  stance: tuple[float, float] | None = None  # the stance (right) foot's reference point
+  corners: tuple[tuple[float, float], ...] | None = None  # its corners, CCW
+  other_foot_corners: tuple[tuple[float, float], ...] | None = None
+  cmp_offset_max: tuple[float, float] | None = None  # m, per axis
   ldot_noise: float | None = None     # N
   dt: float | None = None             # s
   backend: str | None = None          # the humanoid's physics: "jax" (MJX-JAX) or "warp"
@@ -128,12 +130,10 @@ def _plant_options(config: CaptureConfig) -> dict:
     if not (math.isfinite(omega) and omega > 0):
       raise ValueError(f"omega: must be a finite number > 0, got {config.omega!r}")
     options["height"] = dcm.GRAVITY / omega**2
-  if config.corners is not None or config.stance is not None:
-    if config.corners is None or config.stance is None:
-      raise ValueError("corners: give corners and stance together")
+  if config.corners is not None:  # the foot's shape about the stance point
     corners = np.asarray(config.corners, float)
     polygon.check_polygon("corners", corners)
-    stance = np.asarray(config.stance, float)
+    stance = corners.mean(0) if config.stance is None else np.asarray(config.stance, float)
     if stance.shape != (2,) or polygon.signed_distance(jnp.asarray(stance),
                                                        jnp.asarray(corners)) > 0:
       raise ValueError("stance: expected (x, y) inside corners")
@@ -161,7 +161,8 @@ def resolve(config: CaptureConfig, max_batch: int | None = None):
     feet = np.asarray(plant.reset(jax.random.key(0), quiet_stance(
         push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet, float)
   foot = np.asarray(robot.foot, float)
-  stance = np.asarray(config.stance, float) if config.stance is not None else feet[0]
+  stance = (np.asarray(config.stance, float) if config.stance is not None else
+            np.asarray(config.corners, float).mean(0) if config.corners is not None else feet[0])
   other = (np.asarray(config.other_foot_corners, float) if config.other_foot_corners
            is not None else foot + feet[1])
   plain = lambda x: tuple(np.round(np.asarray(x, float), 6).tolist())
@@ -293,20 +294,120 @@ def config_json(config: CaptureConfig) -> str:
   return json.dumps(dataclasses.asdict(config), sort_keys=True)
 
 
-def _wait_for_chunks(chunk_dir, n_chunks, timeout=24 * 3600.0):
-  """Several hosts (`jax.distributed`): each writes its own chunks; wait for the others'."""
-  paths = [os.path.join(chunk_dir, f"chunk_{c:05d}.npz") for c in range(n_chunks)]
+MANIFEST = "manifest.json"  # in the chunk folder, beside config.json and the chunks
+
+
+def check_out(out: str, flag: str = "--out") -> str:
+  """The map's .npz path for `out` (".npz" appended if missing); ValueError
+  (`inputs.check_output`) unless the .npz, its PNG and its chunk folder can be written."""
+  path = out if out.endswith(".npz") else out + ".npz"
+  inputs.check_output(path, flag, given=out)
+  inputs.check_output(path[:-4] + ".png", flag, given=out)
+  inputs.check_output(path + ".chunks", flag, folder=True, given=out)
+  return path
+
+
+def _chunk_path(chunk_dir, c):
+  return os.path.join(chunk_dir, f"chunk_{c:05d}.npz")
+
+
+def _read_chunk(path, rows):
+  """(arrays, None) of a whole chunk file of `rows` scenarios; (None, why) if it is missing,
+  unreadable, truncated or holds anything else."""
+  if not os.path.exists(path):
+    return None, "missing"
+  try:
+    with np.load(path) as data:
+      arrays = {k: data[k] for k in data.files}
+  except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+    return None, f"{type(e).__name__}: {e}"
+  if sorted(arrays) != sorted(rollout.Outcome._fields) or any(
+      a.shape[:1] != (rows,) for a in arrays.values()):
+    return None, "not a whole chunk"
+  return arrays, None
+
+
+def _open_chunks(chunk_dir, digest, text, total, chunk_size, out):
+  """The manifest of `chunk_dir` ({"config": digest, "chunk": scenarios per chunk, "total":
+  scenarios}), written with the config's JSON (config.json) when the sweep is new
+  (`chunk_size()` then fixes the size); ValueError naming the way out if the folder holds
+  another config's sweep or chunks without a manifest."""
+  os.makedirs(chunk_dir, exist_ok=True)
+  path = os.path.join(chunk_dir, MANIFEST)
+  chunks = [n for n in os.listdir(chunk_dir) if n.startswith("chunk_") and n.endswith(".npz")]
+  if os.path.exists(path):
+    try:
+      with open(path) as f:
+        manifest = json.load(f)
+      manifest["config"], manifest["chunk"], manifest["total"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+      raise ValueError(f"{chunk_dir}: its {MANIFEST} cannot be read ({e}), so its "
+                       f"{len(chunks)} chunk(s) cannot be resumed; remove the folder to start "
+                       "over") from None
+    if manifest["config"] != digest:
+      saved = os.path.join(chunk_dir, "config.json")
+      finish = f"--config {saved} --out {out}" if os.path.exists(saved) else "that config"
+      raise ValueError(
+          f"--out {out}: {chunk_dir} holds an unfinished sweep of a different config "
+          f"({len(chunks)} of {-(-manifest['total'] // manifest['chunk'])} chunks done); "
+          f"finish it (rerun with {finish}), or remove {chunk_dir} or choose another --out "
+          "to run this one")
+    return manifest
+  if chunks:
+    raise ValueError(f"{chunk_dir}: holds {len(chunks)} chunk(s) but no {MANIFEST}, so their "
+                     "config is unknown; remove the folder to start over")
+  manifest = {"config": digest, "chunk": chunk_size(), "total": total}
+  _atomic_write(os.path.join(chunk_dir, "config.json"), text)
+  _atomic_write(path, json.dumps(manifest))
+  return manifest
+
+
+def _wait_for_chunks(chunk_dir, parts, rows, timeout=24 * 3600.0):
+  """Several hosts (`jax.distributed`): each writes its own chunks; wait until the others'
+  can be read, filling `parts`."""
   start = time.perf_counter()
-  while not all(os.path.exists(p) for p in paths):
+  while True:
+    for c, part in enumerate(parts):
+      if part is None:
+        parts[c], _ = _read_chunk(_chunk_path(chunk_dir, c), rows(c))
+    if all(p is not None for p in parts):
+      return
     if time.perf_counter() - start > timeout:
       raise RuntimeError(f"{chunk_dir}: other hosts' chunks did not appear in {timeout:.0f} s")
     time.sleep(1.0)
 
 
+def _atomic_write(path, text):
+  tmp = f"{path}.{os.getpid()}.tmp"
+  try:
+    with open(tmp, "w") as f:
+      f.write(text)
+    os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
 def _atomic_save(path, **arrays):
   tmp = f"{path}.{os.getpid()}.tmp.npz"
-  np.savez(tmp, **arrays)
-  os.replace(tmp, path)
+  try:
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
+def _remove_chunks(chunk_dir):
+  """Removes a finished sweep's chunk folder, its manifest last: a removal cut short leaves
+  a folder that a rerun of the same config completes and another config's refuses."""
+  for name in sorted(os.listdir(chunk_dir), key=lambda name: name == MANIFEST):
+    path = os.path.join(chunk_dir, name)
+    if os.path.isdir(path) and not os.path.islink(path):
+      shutil.rmtree(path)
+    else:
+      os.remove(path)
+  os.rmdir(chunk_dir)
 
 
 def _progress(done, total, rate, eta):
@@ -345,7 +446,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   """Runs (or resumes) a sweep and writes `out` (.npz) and its PNG; returns the arrays.
 
   The plant keys left None are the plant's (`resolve`); the .npz's config holds the
-  values that ran."""
+  values that ran. Ctrl-C raises `inputs.Interrupted`, the chunks done kept."""
+  out = check_out(out)
   config, plant = resolve(config)
   params = check(config, plant)
   phases = config.swing + config.double_support + config.final_double_support
@@ -353,8 +455,6 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
     print(f"dcmjax capture: warning: horizon {config.horizon} s is shorter than a step's phases "
           f"({phases} s) plus 0.5 s to settle; rollouts that step cannot come to rest in it",
           file=sys.stderr)
-  if not out.endswith(".npz"):
-    out += ".npz"
   axes = grid(config)
   shape = tuple(v.size for v in axes.values())
   mesh = np.meshgrid(*axes.values(), indexing="ij")
@@ -363,61 +463,75 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   text = config_json(config)
   digest = hashlib.sha256(text.encode()).hexdigest()[:16]
   chunk_dir = out + ".chunks"
-  os.makedirs(chunk_dir, exist_ok=True)
-  manifest_path = os.path.join(chunk_dir, "manifest.json")
-  manifest = None
-  if os.path.exists(manifest_path):
-    with open(manifest_path) as f:
-      manifest = json.load(f)
-    if manifest.get("config") != digest:
-      raise ValueError(f"{chunk_dir}: holds chunks of a different config; remove it or "
-                       "choose another output")
-  if manifest is None:
-    manifest = {"config": digest, "chunk": _chunk_size(config, plant, total), "total": total}
-    tmp = manifest_path + ".tmp"
-    with open(tmp, "w") as f:
-      json.dump(manifest, f)
-    os.replace(tmp, manifest_path)
+  manifest = _open_chunks(chunk_dir, digest, text, total,
+                          lambda: _chunk_size(config, plant, total), out)
   size = manifest["chunk"]
   n_chunks = -(-total // size)
-  devices = jax.local_devices()
-  padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
-  if plant.max_batch is not None and padded > plant.max_batch:  # buffers sized for a chunk
-    plant = resolve(config, max_batch=padded)[1]
-  steps = int(round(config.horizon / config.dt))
-  done, t0, ran = 0, time.perf_counter(), 0
+  rows = lambda c: min((c + 1) * size, total) - c * size
   host, hosts = jax.process_index(), jax.process_count()
-  for c in range(n_chunks):
-    path = os.path.join(chunk_dir, f"chunk_{c:05d}.npz")
-    if not os.path.exists(path) and c % hosts == host:
-      lo, hi = c * size, min((c + 1) * size, total)
-      rows = np.minimum(np.arange(lo, lo + padded), total - 1)  # pad the last chunk
-      scen = rollout.shard(_scenarios(config, {k: v[rows] for k, v in flat.items()}),
-                           devices)
-      outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
-                                   max_steps=config.max_steps, replan=config.replan)
-      arrays = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
-      _atomic_save(path, **arrays)
-      ran += 1
-    done += 1
+  mine = range(host, n_chunks, hosts)
+  parts = [None] * n_chunks
+  done = 0
+  try:
+    corrupt = []
+    for c in mine:
+      parts[c], why = _read_chunk(_chunk_path(chunk_dir, c), rows(c))
+      if parts[c] is None and why != "missing":
+        corrupt.append(f"{os.path.basename(_chunk_path(chunk_dir, c))} ({why})")
+    if corrupt:
+      print(f"dcmjax capture: warning: recomputing {len(corrupt)} corrupt or truncated "
+            f"chunk(s) in {chunk_dir}: {', '.join(corrupt)}", file=sys.stderr)
+    devices = jax.local_devices()
+    padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
+    if plant.max_batch is not None and padded > plant.max_batch:  # buffers sized for a chunk
+      plant = resolve(config, max_batch=padded)[1]
+    steps = int(round(config.horizon / config.dt))
+    t0, ran = time.perf_counter(), 0
+    for c in mine:
+      if parts[c] is None:
+        lo, hi = c * size, c * size + rows(c)
+        index = np.minimum(np.arange(lo, lo + padded), total - 1)  # pad the last chunk
+        scen = rollout.shard(_scenarios(config, {k: v[index] for k, v in flat.items()}),
+                             devices)
+        outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
+                                     max_steps=config.max_steps, replan=config.replan)
+        parts[c] = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
+        _atomic_save(_chunk_path(chunk_dir, c), **parts[c])
+        ran += 1
+      done += 1
+      if progress:
+        elapsed = time.perf_counter() - t0
+        rate = ran * size * steps / elapsed if ran else 0.0
+        eta = elapsed / max(ran, 1) * (len(mine) - done)
+        _progress(done, len(mine), rate, eta)
     if progress:
-      elapsed = time.perf_counter() - t0
-      rate = ran * size * steps / elapsed if ran else 0.0
-      eta = elapsed / max(ran, 1) * (n_chunks - done)
-      _progress(done, n_chunks, rate, eta)
-  if progress:
-    sys.stderr.write("\n")
-  if hosts > 1:
-    _wait_for_chunks(chunk_dir, n_chunks)
-  parts = [dict(np.load(os.path.join(chunk_dir, f"chunk_{c:05d}.npz"))) for c in range(n_chunks)]
-  result = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-  result = {k: v.reshape(shape + v.shape[1:]) for k, v in result.items()}
-  result.update(axes)
-  result.update(analytic(config, axes["direction"]))
-  result["reason_names"] = np.array(rollout.REASONS)
-  result["config"] = np.array(text)
-  _atomic_save(out, **result)
-  figure(result, config, out[:-4] + ".png")
+      sys.stderr.write("\n")
+    if hosts > 1:
+      _wait_for_chunks(chunk_dir, parts, rows)
+    result = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    result = {k: v.reshape(shape + v.shape[1:]) for k, v in result.items()}
+    result.update(axes)
+    result.update(analytic(config, axes["direction"]))
+    result["reason_names"] = np.array(rollout.REASONS)
+    result["config"] = np.array(text)
+    _atomic_save(out, **result)
+    figure(result, config, out[:-4] + ".png")
+  except KeyboardInterrupt:
+    if progress and 0 < done < len(mine):  # end the progress bar's line
+      sys.stderr.write("\n")
+    kept = sum(parts[c] is not None for c in mine)
+    raise inputs.Interrupted(f"interrupted with {kept} of {len(mine)} chunks done, kept in "
+                             f"{chunk_dir}: rerun the same command to resume") from None
+  if hosts > 1:  # every host has read every chunk before one removes them
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices("dcmjax capture: map written")
+  if host == 0:
+    try:
+      _remove_chunks(chunk_dir)
+    except OSError as e:
+      print(f"dcmjax capture: warning: the map is written but its chunk folder is not removed "
+            f"({e}); remove {chunk_dir} before another config's map into {out}",
+            file=sys.stderr)
   return result
 
 
@@ -481,7 +595,7 @@ def load(path: str):
     with np.load(path) as data:
       result = {k: data[k] for k in data.files}
     config = CaptureConfig(**json.loads(str(result["config"])))
-  except (OSError, KeyError, ValueError, TypeError) as e:
+  except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:
     raise ValueError(f"{path}: not a capture map .npz ({e})") from None
   return result, config
 

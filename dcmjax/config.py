@@ -58,6 +58,11 @@ class ControllerConfig:
   replan: bool | None = None  # re-solve the footstep during the swing; None: the plant's
                               #   default (on for the humanoid, off for the reduced-order model)
 
+  # (not a field) keys beyond the defaults' that `inputs.load_config` takes, by dotted name,
+  # with their forms: the DOB's deadband smoothing (N; a tuned gains.json's), one value or
+  # one per axis
+  ALTERNATIVES = {"dob.smoothing": (0.0, (0.0, 0.0, 0.0))}
+
 
 CONTROLLER_KEYS = tuple(f.name for f in dataclasses.fields(ControllerConfig))
 
@@ -88,10 +93,11 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
         replan_until=f(config.replan_until))
   except (TypeError, ValueError) as e:
     raise ValueError(f"controller config: not numbers ({e})") from None
-  reference = controller.default_params()
-  for (name, leaf), (_, ref) in zip(_paths(params), _paths(reference)):
-    if np.shape(leaf) != np.shape(ref):
-      raise ValueError(f"{name}: expected shape {np.shape(ref)}, got {np.shape(leaf)}")
+  reference = dict(_paths(controller.default_params()))
+  for name, leaf in _paths(params):
+    if name in reference and np.shape(leaf) != np.shape(reference[name]):
+      raise ValueError(f"{name}: expected shape {np.shape(reference[name])}, got "
+                       f"{np.shape(leaf)}")
   controller.check_params(params)
   if not (isinstance(config.max_steps, int) and not isinstance(config.max_steps, bool)
           and config.max_steps >= 1):

@@ -44,10 +44,11 @@ import os
 import numpy as np
 
 EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
-# (magnitude N, direction rad, onset s, duration s): four pelvis pushes, the largest 75 N.
-DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 2.0, 0.3), (50.0, np.pi, 3.5, 0.3),
-              (60.0, np.pi / 2, 5.0, 0.3))
-DOB_HORIZON = 7.0
+# (magnitude N, direction rad, onset s, duration s): four pelvis pushes, the largest 75 N,
+# over the step experiments' horizon (so that the three share one compiled program).
+DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 1.5, 0.3), (50.0, np.pi, 2.5, 0.3),
+              (60.0, np.pi / 2, 3.5, 0.3))
+DOB_HORIZON = 5.0
 
 
 def _summary(outcome, series, dt):

@@ -9,25 +9,30 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcmjax import dcm, polygon, trajectory
+from dcmjax.config import ControllerConfig
 from dcmjax.step import StepProblem, solve_step
+
+
+_PAPER = ControllerConfig()
 
 
 @dataclasses.dataclass
 class PlanConfig:
-  """The paper's values (Sec. V-B.1) unless marked as ours."""
+  """The paper's values (Sec. V-B.1; the weights and timing `config.ControllerConfig`'s)
+  unless marked as ours."""
   xi0: tuple = (0.15, 0.0, 0.94)       # m; z sets ω = sqrt(g / ξ0_z)
-  Q: tuple = (0.001, 0.001)
-  R: tuple = (5.0, 0.3)
-  C: tuple = (0.1, 0.1)
+  Q: tuple = _PAPER.Q
+  R: tuple = _PAPER.R
+  C: tuple = _PAPER.C
   foot_length: float = 0.20            # m, along x
   foot_width: float = 0.10             # m
   stance: tuple = (0.0, -0.076)        # m, right-foot centre (ours)
   cmp_offset_max: tuple = (0.05, 0.05)  # m (ours)
   step_min: tuple = (-1.0, -1.0)       # m, loose (ours)
   step_max: tuple = (1.0, 1.0)         # m, loose (ours)
-  swing: float = 0.5                   # s
-  double_support: float = 0.5          # s
-  final_double_support: float = 1.0    # s
+  swing: float = _PAPER.swing                                # s
+  double_support: float = _PAPER.double_support              # s
+  final_double_support: float = _PAPER.final_double_support  # s
   mass: float = 59.0                   # kg, THOR; scales the angular-momentum plot only
 
   def problem(self) -> StepProblem:

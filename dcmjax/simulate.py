@@ -28,6 +28,7 @@ import numpy as np
 from dcmjax.config import ControllerConfig
 
 PAPER_PUSHES = ((120.0, 0.0, 0.1, 0.25), (110.0, 90.0, 0.1, 0.25))
+PUSH_SLOTS = 4  # a scenario's pushes are padded to this many
 
 
 @dataclasses.dataclass
@@ -125,9 +126,10 @@ def build(config: SimulateConfig):
   if round(float(config.horizon) / dt) < 1:
     raise ValueError(f"horizon: {config.horizon} s is shorter than one control step "
                      f"(dt = {dt} s)")
-  # At least two pushes (the others of zero force), so that runs of one and of
-  # two pushes share a compiled program.
-  padded = np.concatenate([pushes, np.tile([[0.0, 0.0, 0.0, 1.0]], (max(0, 2 - len(pushes)), 1))])
+  # At least `PUSH_SLOTS` pushes (the others of zero force), so that runs of up to that
+  # many pushes share a compiled program.
+  padded = np.concatenate([pushes, np.tile([[0.0, 0.0, 0.0, 1.0]],
+                                           (max(0, PUSH_SLOTS - len(pushes)), 1))])
   schedule = push_lib.make_schedule(padded[:, 0], np.radians(padded[:, 1]), padded[:, 2],
                                     padded[:, 3])
   scenario = quiet_stance(schedule, stance_width=width, dtype=jnp.float32)

@@ -1,12 +1,46 @@
-"""Shared test set-up: float64 available, JAX's persistent compilation cache on."""
+"""Shared test set-up: float64 available, JAX's persistent compilation cache on, and the
+humanoid's closed-loop runs that several test files read (one compiled program)."""
 
+import json
 import os
 import sys
 
 import jax
+import numpy as np
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("DCMJAX_JAX_CACHE", os.path.expanduser("~/.cache/dcmjax/jax")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 sys.path.insert(0, os.path.dirname(__file__))
+
+HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
+
+
+@pytest.fixture(scope="session")
+def humanoid_runs(tmp_path_factory):
+  """The humanoid's closed loop, 5 s, one robot: the paper's three experiments through the
+  CLI (`dcmjax experiment`), and quiet standing (`dcmjax.simulate`). All four run one
+  compiled rollout: the same plant, batch, horizon and padded push schedule, the gains
+  traced. {name: (folder, summary or None, series)}."""
+  from dcmjax import cli, simulate
+
+  out = {}
+  with jax.enable_x64(False):  # the humanoid runs in float32
+    for name in HUMANOID_EXPERIMENTS:
+      folder = tmp_path_factory.mktemp(name)
+      assert cli.main(["experiment", name, "--out", str(folder)]) == 0
+      with open(folder / "summary.json") as f:
+        summary = json.load(f)
+      series = None
+      if (folder / "simulate.json").exists():
+        with open(folder / "simulate.json") as f:
+          series = {k: np.asarray(v, float) for k, v in json.load(f)["series"].items()
+                    if k in ("t", "feet", "contact", "configuration", "push", "com")}
+      out[name] = (folder, summary, series)
+    config = simulate.SimulateConfig(model="humanoid", pushes=((0.0, 0.0, 0.3, 0.25),),
+                                     horizon=5.0)
+    outcome, series = simulate.simulate(config)
+  out["standing"] = (None, outcome, series)
+  return out

@@ -8,7 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-from dcmjax import capture, cli, rollout
+from dcmjax import capture, cli, loop
+from dcmjax import config as config_lib
+from envs.humanoid import plant as humanoid_plant
 
 REACH = {"Q": (0.001, 0.001), "R": (0.001, 0.001), "C": (10.0, 10.0)}
 DCM_GRID = dict(space="dcm", directions=8, offset=(0.0, 0.4, 41), horizon=3.0, max_steps=1)
@@ -66,9 +68,9 @@ def test_npz_schema(dcm_maps):
     assert data[name].shape == (8, 41), name
   assert data["step_pos"].shape == (8, 41, 1, 2)
   assert data["analytic_offset"].shape == (8,)
-  assert list(data["reason_names"]) == list(rollout.REASONS)
+  assert list(data["reason_names"]) == list(loop.REASONS)
   config = json.loads(str(data["config"]))
-  for key in ("omega", "swing_time", "stance", "corners", "other_foot_corners", "cmp_offset_max",
+  for key in ("omega", "swing", "stance", "corners", "other_foot_corners", "cmp_offset_max",
               "step_min", "step_max", "Q", "R", "C", "dt", "horizon", "trigger_margin", "gains"):
     assert key in config, key
   assert np.asarray(config["corners"]).shape == (4, 2)
@@ -79,7 +81,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
   config = capture.CaptureConfig(directions=4, magnitude=(100.0, 300.0, 3), horizon=1.0, chunk=4)
   whole = capture.run(config, str(tmp_path / "whole.npz"), progress=False)
   calls = {"n": 0}
-  real = rollout.rollout
+  real = capture.rollout.rollout
 
   def interrupted(*args, **kwargs):
     calls["n"] += 1
@@ -87,11 +89,11 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
       raise KeyboardInterrupt
     return real(*args, **kwargs)
 
-  monkeypatch.setattr(rollout, "rollout", interrupted)
+  monkeypatch.setattr(capture.rollout, "rollout", interrupted)
   with pytest.raises(KeyboardInterrupt):
     capture.run(config, str(tmp_path / "part.npz"), progress=False)
   assert sorted(os.listdir(tmp_path / "part.npz.chunks")) == ["chunk_00000.npz", "manifest.json"]
-  monkeypatch.setattr(rollout, "rollout", real)
+  monkeypatch.setattr(capture.rollout, "rollout", real)
   resumed = capture.run(config, str(tmp_path / "part.npz"), progress=False)
   for key, value in whole.items():
     np.testing.assert_array_equal(resumed[key], value, err_msg=key)
@@ -109,7 +111,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
     (["--duration", "0"], "duration"),
     (["--config", "/nonexistent.json"], "cannot read"),
     (["--gains", "/nonexistent/gains.json"], "gains file /nonexistent/gains.json: cannot read"),
-    (["--backend", "warp"], "backend: only the humanoid"),
+    (["--backend", "warp"], "backend: the lip plant takes none"),
 ])
 def test_capture_cli_rejects_bad_input(args, message, tmp_path, capsys):
   assert cli.main(["capture", "--out", str(tmp_path / "m.npz"), *args]) == 2
@@ -122,22 +124,23 @@ def test_gains_file_sets_the_config_keys(tmp_path):
   path = tmp_path / "gains.json"
   path.write_text(json.dumps({"gains": {"k_xi": [3.0, 2.5, 7.5]}, "dob": {"smoothing": 1.0},
                               "R": [4.0, 0.5], "trigger_margin": 0.03}))
-  config = capture.with_gains(capture.CaptureConfig(Q=(0.002, 0.002)), str(path))
+  config = config_lib.with_gains(capture.CaptureConfig(Q=(0.002, 0.002)), str(path))
   assert config.gains["k_xi"] == [3.0, 2.5, 7.5] and config.gains["k_int"] == [0.75] * 3
   assert config.dob["smoothing"] == 1.0 and config.dob["k_d"] == pytest.approx([1.0, 1.0, 0.7])
   assert config.R == (4.0, 0.5) and config.Q == pytest.approx((0.002, 0.002))
   assert config.trigger_margin == pytest.approx(0.03)
-  params = capture.controller_params(config)
+  params = config_lib.to_params(config)
   assert float(params.dob.smoothing) == 1.0 and float(params.gains.k_xi[0]) == 3.0
   path.write_text(json.dumps({"gains": {"k_p": [1, 1, 1]}}))
   with pytest.raises(ValueError, match="unknown parameter 'gains.k_p'"):
-    capture.with_gains(capture.CaptureConfig(), str(path))
+    config_lib.with_gains(capture.CaptureConfig(), str(path))
 
 
 @pytest.mark.parametrize("config, message", [
     ({"corners": [[0.1, -0.026], [0.1, -0.126], [-0.1, -0.126], [-0.1, -0.026]]}, "clockwise"),
     ({"other_foot_corners": [[-0.1, 0.0], [0.1, 0.0], [0.1, 0.2], [-0.1, 0.2]]}, "translated"),
-    ({"stance": [1.0, 1.0]}, "stance"),
+    ({"stance": [1.0, 1.0], "corners": [[-0.1, -0.126], [0.1, -0.126], [0.1, -0.026],
+                                          [-0.1, -0.026]]}, "stance: expected (x, y) inside"),
     ({"gains": {"k_xi": [2.0, 2.0, 7.5]}}, "gains"),
     ({"Q": [-1.0, 0.0]}, "Q"),
     ({"bogus": 1}, "unknown config key"),
@@ -188,24 +191,27 @@ def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_p
     capture.compare([str(lip_map), str(tmp_path / "o.npz")], str(tmp_path / "bad.png"))
 
 
-@pytest.mark.parametrize("override, key", [
-    ({"space": "dcm"}, "space"), ({"omega": 4.0}, "omega"), ({"dt": 0.01}, "dt")])
-def test_humanoid_map_rejects_keys_its_model_fixes(override, key, tmp_path):
+@pytest.mark.parametrize("override, message", [
+    ({"space": "dcm"}, "space: the humanoid plant starts from its own model"),
+    ({"omega": 4.0}, "omega: the humanoid plant takes none"),
+    ({"dt": 0.01}, "dt: the humanoid plant takes none")])
+def test_humanoid_map_rejects_keys_its_model_fixes(override, message, tmp_path):
   config = capture.CaptureConfig(model="humanoid", **override)
   # x64 off, as the humanoid runs: the model's keys are read off an (eager) MJX reset,
   # whose ops then are the ones the map test above compiled.
-  with pytest.raises(ValueError, match=key), jax.enable_x64(False):
+  with pytest.raises(ValueError, match=message), jax.enable_x64(False):
     capture.run(config, str(tmp_path / "x.npz"), progress=False)
+  assert not os.path.exists(tmp_path / "x.npz.chunks")
 
 
-def test_default_backend_follows_the_device_and_warp(monkeypatch):
-  """MJX-JAX on a CPU; on a GPU, MJX-Warp (measured faster, issue 6) where warp-lang is
-  installed, else MJX-JAX."""
-  assert jax.default_backend() == "cpu" and capture.default_backend() == "jax"
-  monkeypatch.setattr(capture.jax, "default_backend", lambda: "gpu")
+def test_default_impl_follows_the_device_and_warp(monkeypatch):
+  """MJX-JAX on a CPU; on a GPU, MJX-Warp (measured faster) where warp-lang is installed,
+  else MJX-JAX."""
+  assert jax.default_backend() == "cpu" and humanoid_plant.default_impl() == "jax"
+  monkeypatch.setattr(humanoid_plant.jax, "default_backend", lambda: "gpu")
   with monkeypatch.context() as m:
-    m.setattr(capture.importlib.util, "find_spec", lambda name: object())
-    assert capture.default_backend() == capture.GPU_BACKEND == "warp"
+    m.setattr(humanoid_plant.importlib.util, "find_spec", lambda name: object())
+    assert humanoid_plant.default_impl() == humanoid_plant.GPU_IMPL == "warp"
   with monkeypatch.context() as m:
-    m.setattr(capture.importlib.util, "find_spec", lambda name: None)
-    assert capture.default_backend() == "jax"
+    m.setattr(humanoid_plant.importlib.util, "find_spec", lambda name: None)
+    assert humanoid_plant.default_impl() == "jax"

@@ -6,7 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import humanoid, lip, push
+from dcmjax.types import quiet_stance
+from envs import humanoid, push
 
 KP, KD = 2000.0, 40.0  # a stiff joint PD about the stand pose: a plant check, not the controller
 
@@ -30,7 +31,7 @@ def test_mjx_rollout_agrees_with_mujoco_c(env):
 
   @jax.jit
   def run(key):
-    state = env.reset(key, lip.quiet_stance(schedule))
+    state = env.reset(key, quiet_stance(schedule))
 
     def body(state, _):
       d = state.data
@@ -75,12 +76,12 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
   """
   schedule = push.push(50.0, 1.0, onset=0.0, duration=1.0)
   with jax.enable_x64(False):
-    state = env.reset(jax.random.key(0), lip.quiet_stance(schedule))
+    state = env.reset(jax.random.key(0), quiet_stance(schedule))
     lifted = state.data.replace(qpos=state.data.qpos.at[2].add(1.0))
     from mujoco import mjx
     state = state._replace(data=mjx.forward(env.mjx_model, lifted))
-    state = state._replace(info={"momentum": env.mass * humanoid.com_state(
-        env.mjx_model, state.data)[1]})
+    state = state._replace(momentum=env.mass * humanoid.com_state(
+        env.mjx_model, state.data)[1])
     step = jax.jit(env.step)
     for _ in range(3):
       state = step(state, jnp.zeros(12))
@@ -91,7 +92,7 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
 
 def test_reset_observation_matches_the_model(env):
   with jax.enable_x64(False):
-    state = env.reset(jax.random.key(0), lip.quiet_stance(push.push(0.0, 0.0)))
+    state = env.reset(jax.random.key(0), quiet_stance(push.push(0.0, 0.0)))
   obs = state.obs
   np.testing.assert_allclose(np.asarray(obs.feet), [[0.0, -0.076], [0.0, 0.076]], atol=2e-3)
   np.testing.assert_allclose(float(obs.com[2]), 0.94, atol=0.02)
@@ -104,7 +105,7 @@ def test_reset_observation_matches_the_model(env):
 def test_another_humanoid_runs_through_its_spec(env):
   """A humanoid whose names differ (here thor_lite with every name changed) runs once a
   `HumanoidSpec` names its parts; the spec's names are what the plant reads."""
-  from envs import humanoid_model as hm
+  from envs.humanoid import model as hm
   with open(hm.MODEL_PATH) as f:
     xml = f.read()
   renamed = xml.replace("left_", "l_").replace("right_", "r_").replace('"pelvis"', '"base"')
@@ -120,7 +121,7 @@ def test_another_humanoid_runs_through_its_spec(env):
   mirrored = humanoid.HumanoidEnv(other, spec)
   with jax.enable_x64(False):
     obs = jax.jit(mirrored.reset)(jax.random.key(0),
-                                  lip.quiet_stance(push.push(0.0, 0.0))).obs
+                                  quiet_stance(push.push(0.0, 0.0))).obs
   # Against MuJoCo C on the bundled model, by the bundled names.
   stand = hm.stand_data(env.model)
   site = lambda n: stand.site_xpos[mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_SITE, n)]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs import humanoid_model as hm
+from envs.humanoid import model as hm
 
 
 @pytest.fixture(scope="module")

@@ -1,35 +1,19 @@
 """The humanoid's reactive steps: the paper's two step experiments, end to end.
 
-Both experiments run through `dcmjax experiment` (one compiled program for
-the two: equal envs and padded push schedules). The checks compare with the
+Both experiments run through `dcmjax experiment` in the shared runs
+(`humanoid_runs`, tests/conftest.py: one compiled program). The checks compare with the
 paper's outcomes (Sec. V-B.2): a 140 N forward push is recovered by one step
 of the left foot forward; 120 N forward + 110 N left, by a forward, inward
 step of the right foot (paper: [0.395, −0.053] m) first.
 """
 
-import json
-
-import jax
 import numpy as np
 import pytest
 
-from dcmjax import cli
-
 
 @pytest.fixture(scope="module")
-def experiments(tmp_path_factory):
-  out = {}
-  for name in ("step-forward", "step-diagonal"):
-    folder = tmp_path_factory.mktemp(name)
-    with jax.enable_x64(False):  # the humanoid runs in float32 (conftest turns x64 on)
-      assert cli.main(["experiment", name, "--out", str(folder)]) == 0
-    with open(folder / "summary.json") as f:
-      summary = json.load(f)
-    with open(folder / "simulate.json") as f:
-      series = {k: np.asarray(v, float) for k, v in json.load(f)["series"].items()
-                if k in ("t", "feet", "contact", "qpos", "push")}
-    out[name] = (folder, summary, series)
-  return out
+def experiments(humanoid_runs):
+  return {name: humanoid_runs[name] for name in ("step-forward", "step-diagonal")}
 
 
 def test_summaries_follow_the_contract(experiments):
@@ -90,5 +74,5 @@ def test_swing_feet_land_where_the_steps_say(experiments):
     assert near.size  # down within 0.1 s of the planned heel strike
     np.testing.assert_allclose(feet[near[0], k], step["position"], atol=0.02)
   assert contact[-1].all()
-  assert np.isfinite(series["qpos"]).all()
-  assert series["qpos"][:, 2].min() > 0.7  # the pelvis never drops: no fall
+  assert np.isfinite(series["configuration"]).all()
+  assert series["configuration"][:, 2].min() > 0.7  # the pelvis never drops: no fall

@@ -189,9 +189,9 @@ def test_config_file_sets_pushes_and_flags_win(tmp_path, monkeypatch):
   assert config.ldot_noise == 2.0 and config.model == "lip"
   plant, _, scenario, pushes = simulate.build(config)
   np.testing.assert_allclose(pushes, [[50, 180, 0.2, 0.1]])
-  # Padded to two pushes, the second of zero force.
-  np.testing.assert_allclose(np.asarray(scenario.push.direction), [np.pi, 0.0])
-  np.testing.assert_allclose(np.asarray(scenario.push.magnitude), [50.0, 0.0])
+  # Padded to simulate.PUSH_SLOTS pushes, the others of zero force.
+  np.testing.assert_allclose(np.asarray(scenario.push.direction), [np.pi, 0.0, 0.0, 0.0])
+  np.testing.assert_allclose(np.asarray(scenario.push.magnitude), [50.0, 0.0, 0.0, 0.0])
   np.testing.assert_allclose(np.asarray(plant.ldot_noise), [2.0, 2.0, 2.0])
 
 
@@ -203,7 +203,8 @@ def test_gains_file_reaches_the_controller(paper_run, tmp_path):
   _main(["simulate", "--gains", str(path), "--horizon", str(HORIZON), "--out", str(tmp_path)])
   data, s = _load(tmp_path)
   _, paper = _load(paper_run[0])
-  assert data["config"]["gains"] == str(path)
+  assert data["config"]["dob"]["k_d"] == [0.0, 0.0, 0.0]
+  assert data["config"]["trigger_margin"] == pytest.approx(0.02)
   error = lambda s: np.linalg.norm(s["xi_ref"][:, :2] - s["xi"][:, :2], axis=-1).max()
   assert error(s) > 1.5 * error(paper)
 

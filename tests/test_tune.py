@@ -21,7 +21,7 @@ HELD, STEPS, FALLS = range(3)
 
 @pytest.fixture(scope="module")
 def problem64():
-  return tune.make_problem("lip", PUSHES, horizon=2.0, dtype=F64)
+  return tune.make_problem("lip", PUSHES, horizon=2.0, plant_config={"dtype": "float64"})
 
 
 def _events(outcome):
@@ -53,7 +53,7 @@ def test_smoothed_deadband_is_odd_smooth_and_tends_to_the_hard_one():
 def test_the_loop_matches_rollout(problem64):
   """The loss's loop (all QPs under one lax.cond) gives rollout.rollout's outcome."""
   terms, out = tune.simulate(problem64, problem64.base)
-  ref, _ = rollout.rollout(problem64.env.params, problem64.base, problem64.scenarios, 2.0,
+  ref, _ = rollout.rollout(problem64.plant, problem64.base, problem64.scenarios, 2.0,
                            keys=problem64.keys)
   for name, a, b in zip(out._fields, out, ref):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9, err_msg=name)
@@ -85,7 +85,7 @@ def test_gradient_matches_central_differences(problem64):
   """
   params0 = tune.from_controller(problem64.base)
   flat, unravel = ravel_pytree(params0)
-  names = [f"{n}[{i}]" for n, leaf in zip(tune._names(params0), jax.tree.leaves(params0))
+  names = [f"{n}[{i}]" for n, leaf in zip(tune.names(params0), jax.tree.leaves(params0))
            for i in range(max(1, np.size(leaf)))]
   value, grad = jax.value_and_grad(lambda x: tune.objective(problem64, unravel(x)))(flat)
   grad = np.asarray(grad)

@@ -1,7 +1,7 @@
-"""Gain tuning on the MJX humanoid (issue 5, second part): `tune.make_loss("humanoid")`.
+"""Gain tuning on the MJX humanoid: `tune.make_loss("humanoid")`.
 
 The loss runs the full controller (trigger, step QPs replanned in the swing,
-trajectory, PI law with the DOB) on `wholebody.HumanoidPlant` over the
+trajectory, PI law with the DOB) on the humanoid plant over the
 differentiable MJX configuration, float32, on short horizons. Checked here:
 the loss is a finite scalar; its forward-mode gradient (`tune.loss_and_grad`,
 what `fit` uses) points where central differences of the loss do; nothing
@@ -10,8 +10,8 @@ true closed loop; bad input fails clearly.
 
 Compiled programs are shared: every humanoid problem here has B = 2 pushes
 over `HORIZON`, so the loss (`tune.simulate`), its derivatives
-(`tune.loss_and_grad`) and the check (`rollout.rollout` on the model's own
-solver) compile once each (about 1, 2 and 1.5 minutes on 2 CPU cores, cold).
+(`tune.loss_and_grad`), its reverse-mode gradient and the check (`rollout.rollout`
+on the model's own solver) compile once each.
 """
 
 import json
@@ -56,7 +56,7 @@ def test_the_loss_is_a_finite_scalar_on_the_paper_gains(standing, at_paper):
   loss, params0, problem, space = standing
   assert problem.model == "humanoid" and problem.replan and problem.size == 2
   assert problem.dtype == jnp.float32
-  assert problem.env.env.differentiable  # the one-iteration solver (issue 4 §9)
+  assert problem.plant.env.differentiable  # the one-iteration solver
   value = loss(params0)
   assert np.shape(value) == () and value.dtype == jnp.float32
   assert np.isfinite(float(value)) and float(value) > 0
@@ -101,6 +101,18 @@ def test_forward_gradient_agrees_with_central_differences(standing, at_paper):
   # Standing, the trigger margin and the step QP's weights do not reach the loss.
   for name in ("trigger_margin", "Q[0]", "R[0]", "C[0]"):
     assert g[space.names.index(name)] == 0.0, name
+
+
+def test_reverse_mode_agrees_with_forward_mode(standing, at_paper):
+  """`jax.grad` of the loss (reverse mode, through MJX's one-iteration contact solver and
+  the closed loop's checkpointed scan) against the forward-mode gradient."""
+  _, params0, problem, space = standing
+  with jax.enable_x64(False):
+    reverse = jax.grad(lambda g: tune.objective(problem, g))(params0)
+  reverse = np.asarray(ravel_pytree(reverse)[0], float)[space.free]
+  forward = at_paper[1][space.free]
+  assert np.all(np.isfinite(reverse))
+  np.testing.assert_allclose(reverse, forward, rtol=2e-3, atol=1e-4 * np.abs(forward).max())
 
 
 def test_no_nan_where_a_rollout_falls(standing):
@@ -164,19 +176,19 @@ def test_run_writes_gains_results_and_the_check(tmp_path, standing):
 
 def test_bad_input():
   with pytest.raises(ValueError, match="unknown parameter 'k_p'"):
-    tune.tuned_params({"k_p": 1.0})
+    tune.as_gains({"k_p": 1.0})
   with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):
-    tune.tuned_params({"gains": {"k_xi": [2.0, float("nan"), 7.5]}})
+    tune.as_gains({"gains": {"k_xi": [2.0, float("nan"), 7.5]}})
   paper = tune.paper_gains()
   bad = paper._replace(dob=paper.dob._replace(cutoff=jnp.asarray(jnp.inf)))
   with pytest.raises(ValueError, match=r"dob\.cutoff: contains NaN or inf"):
     tune.as_gains(bad)
   with pytest.raises(ValueError, match=r"dob\.cutoff: the initial value is not finite"):
     tune.search_space(bad, "humanoid")
-  with pytest.raises(ValueError, match="float32"):
-    tune.make_problem("humanoid", STANDING, horizon=HORIZON, dtype=jnp.float64)
-  with pytest.raises(ValueError, match="ldot_noise"):
-    tune.make_problem("humanoid", STANDING, horizon=HORIZON, ldot_noise=1.0)
+  with pytest.raises(ValueError, match="dtype: not a key of the humanoid plant"):
+    tune.make_problem("humanoid", STANDING, horizon=HORIZON, plant_config={"dtype": "float64"})
+  with pytest.raises(ValueError, match="ldot_noise: not a key of the humanoid plant"):
+    tune.make_problem("humanoid", STANDING, horizon=HORIZON, plant_config={"ldot_noise": 1.0})
   with pytest.raises(ValueError, match="horizon"):
     tune.make_problem("humanoid", STANDING, horizon=0.001)
   with pytest.raises(ValueError, match="empty"):

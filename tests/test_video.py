@@ -9,7 +9,7 @@ import pytest
 from PIL import Image, ImageSequence
 
 from dcmjax import video
-from envs import humanoid_model
+from envs.humanoid import model as humanoid_model
 
 W, H = 160, 120
 

@@ -7,8 +7,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from dcmjax import capture, controller, rollout, wholebody
-from envs import humanoid, lip, push
+import envs
+from dcmjax import capture, controller, rollout
+from dcmjax.types import quiet_stance
+from envs import humanoid, push
+from envs.humanoid import mjx_adapter
 
 pytest.importorskip("warp", reason="needs warp-lang: pip install \".[test,warp]\"")
 
@@ -29,11 +32,11 @@ def test_full_m_is_mujoco_c_mass_matrix(impl):
   qpos = env.stand_qpos.copy()
   qpos[env.idx.qadr] += 0.2 * np.sin(np.arange(12))
   with jax.enable_x64(False):
-    d = env.reset(jax.random.key(0), lip.quiet_stance(push.push(0.0, 0.0, 0.0, 1.0))).data
+    d = env.reset(jax.random.key(0), quiet_stance(push.push(0.0, 0.0, 0.0, 1.0))).data
     d = d.replace(qpos=jnp.asarray(qpos, jnp.float32))
     from mujoco import mjx
     d = mjx.forward(env.mjx_model, d)
-    M = np.asarray(humanoid.full_m(env.mjx_model, d))
+    M = np.asarray(mjx_adapter.full_m(env.mjx_model, d))
   want = _c_full_m(env.model, qpos, np.zeros(env.model.nv))
   np.testing.assert_allclose(M, want, atol=1e-5 * np.abs(want).max())
   assert np.abs(M - M.T).max() == 0.0
@@ -45,12 +48,11 @@ def rollouts():
   under each implementation."""
   pushes = [push.make_schedule([40.0, 0.0], [1.2, 0.0], [0.1, 0.0], [0.25, 1.0]),
             push.make_schedule([140.0, 0.0], [0.0, 0.0], [0.1, 0.0], [0.25, 1.0])]
-  scen = jax.tree.map(lambda *x: jnp.stack(x), *[lip.quiet_stance(p) for p in pushes])
+  scen = jax.tree.map(lambda *x: jnp.stack(x), *[quiet_stance(p) for p in pushes])
   out = {}
   with jax.enable_x64(False):
     for impl in humanoid.IMPLS:
-      env = humanoid.HumanoidEnv(impl=impl, worlds=2 if impl == "warp" else None)
-      plant = wholebody.HumanoidPlant(env)
+      plant = envs.make("humanoid", impl=impl, max_batch=2)
       _, rec = rollout.rollout(plant, controller.default_params(), scen, 0.6, replan=True,
                                record=True)
       out[impl] = jax.tree.map(np.asarray, rec)
@@ -71,11 +73,11 @@ def test_warp_closed_loop_matches_jax(rollouts):
 
 def test_batch_over_warp_worlds_is_refused():
   """MJX-Warp's contact buffer holds `worlds` robots: a larger batch would drop contacts."""
-  plant = wholebody.HumanoidPlant(humanoid.HumanoidEnv(impl="warp", worlds=1))
+  plant = envs.make("humanoid", impl="warp", max_batch=1)
   scen = jax.tree.map(lambda x: jnp.stack([x, x]),
-                      lip.quiet_stance(push.make_schedule([0.0, 0.0], [0.0, 0.0], [0.1, 0.0],
+                      quiet_stance(push.make_schedule([0.0, 0.0], [0.0, 0.0], [0.1, 0.0],
                                                           [0.25, 1.0])))
-  with pytest.raises(ValueError, match=r"batch of 2 exceeds the MJX-Warp env's worlds \(1\)"):
+  with pytest.raises(ValueError, match=r"batch of 2 exceeds the humanoid plant's max_batch \(1\)"):
     rollout.rollout(plant, controller.default_params(), scen, 0.1)
 
 
@@ -88,5 +90,5 @@ def test_bad_impl_is_refused():
     humanoid.HumanoidEnv(impl="warp", worlds=0)
   with pytest.raises(ValueError, match="impl 'jax' takes none"):
     humanoid.HumanoidEnv(worlds=4)
-  with pytest.raises(ValueError, match="backend: only the humanoid"):
-    capture.plant_config(capture.CaptureConfig(backend="warp"))
+  with pytest.raises(ValueError, match="backend: the lip plant takes none"):
+    capture.resolve(capture.CaptureConfig(backend="warp"))

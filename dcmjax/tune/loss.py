@@ -45,6 +45,7 @@ is the loss's strongest lever (it decides whether and when to step), so
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -197,4 +198,4 @@ def make_loss(model: str = "lip", **options):
   on the differentiable MJX configuration; float32). The humanoid's loss runs with x64
   off whatever the caller's setting."""
   problem = make_problem(model, **options)
-  return lambda gains: objective(problem, gains), from_controller(problem.base)
+  return functools.partial(objective, problem), from_controller(problem.base)

@@ -1,7 +1,7 @@
 """The MuJoCo humanoid the MJX plant simulates: loading, naming, basic quantities.
 
 The bundled model, `thor_lite.xml` (59 kg, sized after THOR; see
-`envs/assets/README.md`), is one choice: any humanoid MJCF can stand in if a
+`envs/humanoid/assets/README.md`), is one choice: any humanoid MJCF can stand in if a
 `HumanoidSpec` names its pelvis body, foot sites, foot corner sites, leg joints
 and actuators, and it has a `stand` keyframe. `check_spec` says what is missing.
 """
