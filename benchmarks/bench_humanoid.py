@@ -1,13 +1,15 @@
-"""Benchmark of the MJX humanoid (issue 4 §8, issue 6): env-steps per second.
+"""Benchmark of the MJX humanoid: env-steps per second.
 
 Times, for each batch size, batched rollouts of thor_lite:
-- MJX physics only: `envs.humanoid.HumanoidEnv.step` in a `fori_loop`,
-  vmapped over robots, with a joint PD to the stand pose plus the bias
-  forces, so the robot stands on its 8 corner contacts (zero torques would
-  time a robot that falls through the floor, with no contact to solve);
-- the full stack: `dcmjax.rollout.rollout` on `dcmjax.wholebody.HumanoidPlant`
-  (trigger, step QPs with replanning, trajectory, PI law with the DOB, force
-  distribution, inverse dynamics, swing foot), pushed at 140 N forward;
+- MJX physics only: the plant's physics (`plant.env`, an
+  `envs.humanoid.HumanoidEnv`) stepped in a `fori_loop`, vmapped over robots,
+  with a joint PD to the stand pose plus the bias forces, so the robot stands
+  on its 8 corner contacts (zero torques would time a robot that falls through
+  the floor, with no contact to solve);
+- the full stack: `dcmjax.rollout.rollout` on the humanoid plant
+  (`envs.make("humanoid", impl=..., max_batch=B)`: trigger, step QPs with
+  replanning, trajectory, PI law with the DOB, force distribution, inverse
+  dynamics, swing foot), pushed at 140 N forward;
 and beside them, in the same run, MuJoCo C stepping the same model
 (`mujoco.rollout`, open loop, the stand pose's gravity torques held) on every
 core and on one thread.
@@ -16,6 +18,7 @@ One env-step is one robot advanced one control step (2 physics steps of
 
 `--impls jax warp` times both MJX implementations (MJX-Warp needs
 `warp-lang`: `pip install "mujoco-mjx[warp]"`), on the same model and batches.
+Both run under the plant's JAX configuration (`plant.scope()`: x64 off).
 
 `--cache-check` also times the full stack's first call in two fresh
 processes sharing one new persistent compilation cache: cold, then warm.
@@ -39,9 +42,11 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+import envs  # noqa: E402
 from common import machine  # noqa: E402
-from dcmjax import controller, rollout, wholebody  # noqa: E402
-from envs import humanoid, lip, push  # noqa: E402
+from dcmjax import controller, rollout  # noqa: E402
+from dcmjax.types import quiet_stance  # noqa: E402
+from envs import humanoid, push  # noqa: E402
 
 
 def timed(fn, *args, repeats=3):
@@ -58,13 +63,14 @@ def timed(fn, *args, repeats=3):
 
 
 def scenarios(batch):
-  one = lip.quiet_stance(push.make_schedule([140.0, 0.0], [0.0, 0.0], [0.2, 0.0], [0.25, 1.0]))
+  one = quiet_stance(push.make_schedule([140.0, 0.0], [0.0, 0.0], [0.2, 0.0], [0.25, 1.0]))
   return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), one)
 
 
 def physics(env, steps, batch):
-  """The physics-only rollout and its input: vmapped over scenarios, not over unused keys
-  (a vmap over an input the body ignores computes one robot, not `batch`)."""
+  """The physics-only rollout of `env` (a plant's `HumanoidEnv`) and its input: vmapped
+  over scenarios, not over unused keys (a vmap over an input the body ignores computes
+  one robot, not `batch`)."""
 
   idx, stand = env.idx, jnp.asarray(env.stand_qpos, jnp.float32)
 
@@ -83,6 +89,7 @@ def physics(env, steps, batch):
 
 
 def full_stack(plant, horizon, batch):
+  """The closed-loop rollout on `plant` (`envs.make("humanoid", ...)`) and its input."""
   params = controller.default_params()
   scen = scenarios(batch)
   run = lambda s: rollout.rollout(plant, params, s, horizon, replan=True)[0].recovered
@@ -112,10 +119,11 @@ def mujoco_c(env, steps, batch, threads):
 
 def cache_check(horizon):
   """First-call seconds of a batch-64 full stack in two fresh processes sharing a new cache."""
-  code = ("import time, jax; t0 = time.perf_counter(); import bench_humanoid as b; "
-          "from dcmjax import wholebody; from envs import humanoid; "
-          f"fn, s = b.full_stack(wholebody.HumanoidPlant(humanoid.HumanoidEnv()), {horizon}, 64); "
-          "jax.block_until_ready(fn(s)); print(time.perf_counter() - t0)")
+  code = "\n".join([
+      "import time, jax", "t0 = time.perf_counter()", "import bench_humanoid as b, envs",
+      "plant = envs.make('humanoid', impl='jax')", "with plant.scope():",
+      f"  fn, s = b.full_stack(plant, {horizon}, 64)", "  jax.block_until_ready(fn(s))",
+      "print(time.perf_counter() - t0)"])
   with tempfile.TemporaryDirectory() as cache:
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
@@ -137,7 +145,9 @@ def main():
   parser.add_argument("--cache-check", action="store_true")
   args = parser.parse_args()
   jax.config.update("jax_enable_x64", False)
-  env = humanoid.HumanoidEnv()
+  # The MJX-JAX plant: MuJoCo C steps its model, and its control step counts the horizon.
+  reference = envs.make("humanoid", impl="jax")
+  env = reference.env
   steps = int(round(args.horizon / env.dt))
   threads = os.cpu_count() or 1
   rows = []
@@ -145,12 +155,14 @@ def main():
     c_all = mujoco_c(env, steps, batch, threads)
     c_one = mujoco_c(env, steps, batch, 1)
     for impl in args.impls:
-      # MJX-Warp's contact buffer is sized for the batch (envs.humanoid: worlds).
-      e = env if impl == "jax" else humanoid.HumanoidEnv(impl=impl, worlds=batch)
-      fn, arg = physics(e, steps, batch)
-      first_p, wall_p = timed(fn, arg, repeats=args.repeats)
-      fn, arg = full_stack(wholebody.HumanoidPlant(e), args.horizon, batch)
-      first_f, wall_f = timed(fn, arg, repeats=args.repeats)
+      # MJX-Warp's contact buffer is sized for the batch (the plant's max_batch).
+      plant = (reference if impl == "jax" else
+               envs.make("humanoid", impl=impl, max_batch=batch))
+      with plant.scope():
+        fn, arg = physics(plant.env, steps, batch)
+        first_p, wall_p = timed(fn, arg, repeats=args.repeats)
+        fn, arg = full_stack(plant, args.horizon, batch)
+        first_f, wall_f = timed(fn, arg, repeats=args.repeats)
       rows.append((impl, batch, first_p - wall_p, batch * steps / wall_p, first_f - wall_f,
                    batch * steps / wall_f, wall_f / wall_p - 1.0, 1.0 / c_all, 1.0 / c_one))
       print(f"done: {impl} batch {batch}", file=sys.stderr, flush=True)

@@ -1,11 +1,12 @@
-"""Benchmark of the closed-loop stack on the reduced-order model (issue 3 §6).
+"""Benchmark of the closed-loop stack on the reduced-order model.
 
-Times `dcmjax.rollout.rollout` (plant, trigger, step QPs, trajectories, PI law
-with the DOB, outcome monitor) over batches of push scenarios, and beside it,
-in the same run, a bare loop: the point mass (`envs.lip.lip_step`) under the PI
-law alone (`dcmjax.tracking.dcm_pi`), vmapped, same dt, batch and pushes,
-`lax.scan` over the control steps, with no trigger, QP, trajectory, DOB,
-polygon or monitor. The bare loop's throughput is the peer; its arrays are
+Times `dcmjax.rollout.rollout` on the LIP plant (`envs.make("lip")`) with the
+controller (trigger, step QPs, trajectories, PI law with the DOB, outcome
+monitor) over batches of push scenarios, and beside it, in the same run, a bare
+loop: the point mass (`envs.lip.lip_step`) under the PI law alone
+(`dcmjax.tracking.dcm_pi`), vmapped, same dt, batch and pushes, `lax.scan`
+over the control steps, with no trigger, QP, trajectory, DOB, polygon or
+monitor. The bare loop's throughput is the peer; its arrays are
 (2, B), and the same loop with (B, 2) arrays (rollout's layout) is timed too.
 
 One scenario-step is one scenario advanced one control step; a rollout of B
@@ -41,16 +42,19 @@ import numpy as np
 sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import dcmjax  # noqa: E402
+import envs  # noqa: E402
 from common import machine  # noqa: E402
 from dcmjax import controller, rollout, tracking  # noqa: E402
+from dcmjax.types import quiet_stance  # noqa: E402
 from envs import lip  # noqa: E402
 from envs import push as push_lib  # noqa: E402
 
-SOURCES = ("dcmjax/rollout.py", "dcmjax/controller.py", "dcmjax/step.py", "dcmjax/tracking.py",
-           "dcmjax/trajectory.py", "dcmjax/polygon.py", "envs/lip.py", "envs/push.py")
+SOURCES = ("dcmjax/rollout.py", "dcmjax/loop.py", "dcmjax/controller.py", "dcmjax/types.py",
+           "dcmjax/step.py", "dcmjax/tracking.py", "dcmjax/trajectory.py", "dcmjax/polygon.py",
+           "dcmjax/dcm.py", "envs/base.py", "envs/lip.py", "envs/push.py")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(dcmjax.__file__)))
-REFERENCE_BARE = 2e8    # issue 3 §6: the bare loop on the 2-core VM, scenario-steps/s
-TARGET_FULL = 5e7       # issue 3 §6: the full stack's target, scenario-steps/s
+REFERENCE_BARE = 2e8    # the bare loop on the 2-core VM, scenario-steps/s
+TARGET_FULL = 5e7       # the full stack's target, scenario-steps/s
 
 
 def log(*args):
@@ -118,7 +122,7 @@ def grid(batch, n_mag, max_force, dtype):
 
 
 def scenarios(batch, n_mag, max_force, onset, duration, dtype):
-  base = lip.quiet_stance(push_lib.push(1.0, 0.0, onset, duration))
+  base = quiet_stance(push_lib.push(1.0, 0.0, onset, duration))
   batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), base)
   mag, direction = grid(batch, n_mag, max_force, dtype)
   push = batched.push._replace(magnitude=jnp.asarray(mag)[:, None],
@@ -129,7 +133,8 @@ def scenarios(batch, n_mag, max_force, onset, duration, dtype):
 # --- the bare loop -------------------------------------------------------------
 
 def make_bare(plant, params, batch_major=False):
-  """jit(scenarios, steps) -> (com, vel): point mass + PI law to the centre of the feet.
+  """jit(scenarios, steps) -> (com, vel): point mass + PI law to the centre of the feet,
+  with the plant's robot (mass, ω, dt).
 
   vmapped over the scenarios' axis; by default the loop's arrays are (2, B)
   (batch last), with `batch_major` (B, 2) as in `rollout`.
@@ -141,8 +146,9 @@ def make_bare(plant, params, batch_major=False):
   layout = (lambda x: x) if batch_major else (lambda x: x.T)
 
   def run(scen, steps):
-    dtype = plant.mass.dtype
-    omega, mass, dt = plant.omega, plant.mass, plant.dt
+    robot = plant.robot
+    dtype = robot.mass.dtype
+    omega, mass, dt = robot.omega, robot.mass, robot.dt
     sched = jax.tree.map(lambda x: x.astype(dtype), scen.push)
     # The push's force while it acts (one push per schedule), computed once.
     force = layout(jax.vmap(push_lib.force)(sched, sched.onset[:, 0])[:, :2])
@@ -250,10 +256,11 @@ def main():
   print(f"sources: sha256 {digest} over {', '.join(SOURCES)} (commit {commit()})")
   load0 = load()
 
-  plant = lip.default_params(dt=args.dt)
+  plant = envs.make("lip", dt=args.dt)
   params = controller.default_params()
-  dtype = np.dtype(plant.mass.dtype)
-  steps_of = lambda h: int(round(h / float(plant.dt)))
+  dtype = np.dtype(plant.robot.mass.dtype)
+  dt = float(plant.robot.dt)
+  steps_of = lambda h: int(round(h / dt))
   bare = make_bare(plant, params)
   bare_bm = make_bare(plant, params, batch_major=True)
 
@@ -332,7 +339,7 @@ def main():
   m = results[(map_batch, args.map_horizon)]
   print(f"- Push map {n_dir} directions × {n_mag} magnitudes (0 to {args.max_force:g} N, "
         f"onset {args.onset:g} s, {args.duration:g} s long), {args.map_horizon:g} s horizon "
-        f"({m['steps']} steps of dt = {float(plant.dt):g} s): wall time {m['median']:.3g} s "
+        f"({m['steps']} steps of dt = {dt:g} s): wall time {m['median']:.3g} s "
         f"(median of {m['reps']}; first call, with compilation, {m['first']:.2f} s), "
         f"{m['recovered']:.1%} recovered.")
   def slopes(rows, key):
@@ -356,11 +363,11 @@ def main():
   best_b = max(results.values(), key=lambda r: r["b_rate"])
   print(f"- Best full stack {best['rate']:.3g} scenario-steps/s (batch {best['batch']:,}, "
         f"{best['horizon']:g} s), best bare loop {best_b['b_rate']:.3g} (batch "
-        f"{best_b['batch']:,}, {best_b['horizon']:g} s). Issue 3 §6 reference: bare ≈ "
+        f"{best_b['batch']:,}, {best_b['horizon']:g} s). Reference: bare ≈ "
         f"{REFERENCE_BARE:.0e}/s on the 2-core VM, full-stack target ≥ {TARGET_FULL:.0e}/s "
         f"(full / bare ≥ 0.25).")
   print(f"- Full: `rollout.rollout(plant, params, scenarios, horizon)` with "
-        f"`envs.lip.default_params(dt={float(plant.dt):g})`, `controller.default_params()` "
+        f"`envs.make(\"lip\", dt={dt:g})`, `controller.default_params()` "
         f"({dtype.name}) and rollout's defaults (max_steps 2, group max(8, B/16), keys "
         f"0..B−1 made in each call), blocked on with `jax.block_until_ready`. Its first call "
         f"compiles and runs once; compile ≈ first − median. Bare: `jit(lax.scan)` of "
