@@ -25,9 +25,13 @@ The .npz schema (a contract):
 
 Chunks: the flattened grid is cut into chunks of one size (fixed at the first
 run from the memory available, then kept in the manifest); each chunk is
-written atomically to `out + ".chunks/"`. A rerun with the same config skips
-the chunks already there, so an interrupted sweep resumes and gives exactly
-the result of an uninterrupted one.
+written atomically to `out + ".chunks/"`, beside manifest.json and
+config.json (the config as given). A rerun with the same config skips the
+chunks already there (recomputing any that is truncated or corrupt), so an
+interrupted sweep (Ctrl-C: `inputs.Interrupted`) resumes and gives exactly
+the result of an uninterrupted one. Once the map is written the folder is
+removed; while it holds an unfinished sweep, another config's into the same
+`out` is refused (`--config out.npz.chunks/config.json` finishes that one).
 
 Devices and hosts: each chunk's scenarios are split over every local device
 (`rollout.shard`: a `NamedSharding` over a 1-D mesh, the control code unchanged);
@@ -177,13 +181,18 @@ def resolve(config: CaptureConfig, max_batch: int | None = None):
   return resolved, plant
 
 
-def check(config: CaptureConfig, plant):
-  """ValueError naming the key for anything a sweep of a resolved config cannot run with."""
+def check_space(config: CaptureConfig, plant):
+  """ValueError unless `plant` (made, not yet reset) can start the config's sweep space."""
   if config.space not in SPACES:
     raise ValueError(f"space: expected one of {SPACES}, got {config.space!r}")
   if config.space == "dcm" and not plant.sets_initial_state:
     raise ValueError(f"space: the {config.model} plant starts from its own model, so only "
                      "push space (dcm space sets an initial DCM)")
+
+
+def check(config: CaptureConfig, plant):
+  """ValueError naming the key for anything a sweep of a resolved config cannot run with."""
+  check_space(config, plant)
   for name in ("horizon",):
     value = getattr(config, name)
     if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -327,11 +336,12 @@ def _read_chunk(path, rows):
   return arrays, None
 
 
-def _open_chunks(chunk_dir, digest, text, total, chunk_size, out):
+def _open_chunks(chunk_dir, digest, given, total, chunk_size, out):
   """The manifest of `chunk_dir` ({"config": digest, "chunk": scenarios per chunk, "total":
-  scenarios}), written with the config's JSON (config.json) when the sweep is new
-  (`chunk_size()` then fixes the size); ValueError naming the way out if the folder holds
-  another config's sweep or chunks without a manifest."""
+  scenarios}), written with the config as given (`given`, JSON: config.json, which
+  `--config` reruns) when the sweep is new (`chunk_size()` then fixes the size); ValueError
+  naming the way out if the folder holds another config's sweep or chunks without a
+  manifest."""
   os.makedirs(chunk_dir, exist_ok=True)
   path = os.path.join(chunk_dir, MANIFEST)
   chunks = [n for n in os.listdir(chunk_dir) if n.startswith("chunk_") and n.endswith(".npz")]
@@ -357,7 +367,7 @@ def _open_chunks(chunk_dir, digest, text, total, chunk_size, out):
     raise ValueError(f"{chunk_dir}: holds {len(chunks)} chunk(s) but no {MANIFEST}, so their "
                      "config is unknown; remove the folder to start over")
   manifest = {"config": digest, "chunk": chunk_size(), "total": total}
-  _atomic_write(os.path.join(chunk_dir, "config.json"), text)
+  _atomic_write(os.path.join(chunk_dir, "config.json"), given)
   _atomic_write(path, json.dumps(manifest))
   return manifest
 
@@ -448,6 +458,9 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   The plant keys left None are the plant's (`resolve`); the .npz's config holds the
   values that ran. Ctrl-C raises `inputs.Interrupted`, the chunks done kept."""
   out = check_out(out)
+  if config.space != "push":  # before `resolve` resets the plant (minutes for the humanoid)
+    check_space(config, envs.make(config.model))
+  given = config_json(config)  # what reruns it exactly: the plant made from the same keys
   config, plant = resolve(config)
   params = check(config, plant)
   phases = config.swing + config.double_support + config.final_double_support
@@ -463,7 +476,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   text = config_json(config)
   digest = hashlib.sha256(text.encode()).hexdigest()[:16]
   chunk_dir = out + ".chunks"
-  manifest = _open_chunks(chunk_dir, digest, text, total,
+  manifest = _open_chunks(chunk_dir, digest, given, total,
                           lambda: _chunk_size(config, plant, total), out)
   size = manifest["chunk"]
   n_chunks = -(-total // size)

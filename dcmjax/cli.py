@@ -1,9 +1,9 @@
 """The `dcmjax` command line."""
 
 import argparse
-import dataclasses
-import json
 import sys
+
+from dcmjax import inputs
 
 
 def _enable_compilation_cache():
@@ -15,39 +15,14 @@ def _enable_compilation_cache():
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-def _load_config(cls, path, overrides):
-  """A dataclass config from its defaults, then a JSON file, then flags; unknown keys fail."""
-  values = {}
-  if path:
-    try:
-      with open(path) as f:
-        values = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-      raise ValueError(f"--config {path}: cannot read it ({e})") from None
-    if not isinstance(values, dict):
-      raise ValueError(f"--config {path}: expected a JSON object")
-  values.update({k: v for k, v in overrides.items() if v is not None})
-  names = {f.name for f in dataclasses.fields(cls)}
-  unknown = sorted(set(values) - names)
-  if unknown:
-    raise ValueError(f"unknown config key(s) {unknown}; known: {sorted(names)}")
-  tuples = lambda v: tuple(map(tuples, v)) if isinstance(v, (list, tuple)) else v
-  config = cls(**{k: tuples(v) if isinstance(v, list) else v for k, v in values.items()})
-  variable = getattr(cls, "VARIABLE_LENGTH", ())
-  for field in dataclasses.fields(cls):
-    value, default = getattr(config, field.name), field.default
-    if isinstance(default, tuple) and field.name not in variable and (
-        not isinstance(value, tuple) or len(value) != len(default)):
-      raise ValueError(f"{field.name}: expected {len(default)} numbers, got {value!r}")
-  return config
-
-
 def _plan_step(args):
   from dcmjax import plan_step
   overrides = {k: getattr(args, k) for k in ("xi0", "Q", "R", "C", "stance", "cmp_offset_max",
                                              "step_min", "step_max", "swing", "foot_length",
                                              "foot_width")}
-  config = _load_config(plan_step.PlanConfig, args.config, overrides)
+  config = inputs.load_config(plan_step.PlanConfig, args.config, overrides)
+  if args.out:
+    inputs.check_output(args.out, folder=True)
   plan_step.run(config, args.out)
 
 
@@ -57,14 +32,20 @@ def _capture(args):
                "magnitude": args.magnitude, "offset": args.offset, "duration": args.duration,
                "onset": args.onset, "horizon": args.horizon, "dt": args.dt,
                "max_steps": args.max_steps, "chunk": args.chunk, "backend": args.backend}
-  config = _load_config(capture.CaptureConfig, args.config, overrides)
+  config = inputs.load_config(capture.CaptureConfig, args.config, overrides)
+  other = {"push": ("--offset",), "dcm": ("--magnitude", "--duration", "--onset")}
+  for flag in other.get(config.space, ()):
+    if getattr(args, flag[2:]) is not None:
+      raise ValueError(f"{flag}: not swept in {config.space} space (--space "
+                       f"{'dcm' if config.space == 'push' else 'push'} sweeps it)")
+  out = capture.check_out(args.out)
   if args.gains is not None:
-    config = capture.with_gains(config, args.gains)
+    from dcmjax import config as config_lib
+    config = config_lib.with_gains(config, args.gains)
   if args.distributed:
     import jax
     jax.distributed.initialize()
   result = capture.run(config, args.out, progress=not args.quiet)
-  out = args.out if args.out.endswith(".npz") else args.out + ".npz"
   rate = float(result["recovered"].mean())
   print(f"{config.space} space, {result['recovered'].size} rollouts: {100 * rate:.1f}% recovered; "
         f"wrote {out} and {out[:-4]}.png")
@@ -72,32 +53,50 @@ def _capture(args):
 
 def _compare(args):
   from dcmjax import capture
+  inputs.check_figure(args.out)
   capture.compare(args.maps, args.out)
   print(f"wrote {args.out}")
 
 
+def _experiment(args):
+  from dcmjax import experiment
+  inputs.check_output(args.out, folder=True)
+  if args.video is not None:
+    inputs.check_video(args.video)
+  experiment.run(args.name, args.out, args.video, args.gains)
+
+
+class _Parser(argparse.ArgumentParser):
+  """Errors in one line, `prog: error: message` (no usage; --help gives it)."""
+
+  def error(self, message):
+    self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser():
-  parser = argparse.ArgumentParser(
+  number = inputs.finite_float
+  parser = _Parser(
       prog="dcmjax", description="DCM push recovery (PI law, DOB, reactive-step QP) in JAX.")
   sub = parser.add_subparsers(dest="command", required=True)
   p = sub.add_parser("plan-step", help="the paper's reactive-step planning example (Fig. 8)",
                      description="Solves one reactive-step QP (Eq. 11-14) with the paper's "
                      "values as defaults, prints the plan and writes plan.json and a "
                      "Fig. 8-style plan.png.")
-  p.add_argument("--xi0", type=float, nargs=3, metavar=("X", "Y", "Z"),
+  p.add_argument("--xi0", type=number, nargs=3, metavar=("X", "Y", "Z"),
                  help="initial DCM, m (default 0.15 0 0.94); Z sets omega")
   for name in ("Q", "R", "C"):
-    p.add_argument(f"--{name}", type=float, nargs=2, metavar=("X", "Y"), help=f"Eq. 12 weight {name}")
-  p.add_argument("--stance", type=float, nargs=2, metavar=("X", "Y"), help="stance-foot centre, m")
-  p.add_argument("--cmp-offset-max", type=float, nargs=2, metavar=("X", "Y"),
+    p.add_argument(f"--{name}", type=number, nargs=2, metavar=("X", "Y"),
+                   help=f"Eq. 12 weight {name}")
+  p.add_argument("--stance", type=number, nargs=2, metavar=("X", "Y"), help="stance-foot centre, m")
+  p.add_argument("--cmp-offset-max", type=number, nargs=2, metavar=("X", "Y"),
                  help="bound on |CMP - CoP| per axis, m")
-  p.add_argument("--step-min", type=float, nargs=2, metavar=("X", "Y"),
+  p.add_argument("--step-min", type=number, nargs=2, metavar=("X", "Y"),
                  help="lower bound on footstep - stance, m")
-  p.add_argument("--step-max", type=float, nargs=2, metavar=("X", "Y"),
+  p.add_argument("--step-max", type=number, nargs=2, metavar=("X", "Y"),
                  help="upper bound on footstep - stance, m")
-  p.add_argument("--swing", type=float, help="swing duration, s (default 0.5)")
-  p.add_argument("--foot-length", type=float, help="foot length along x, m (default 0.2)")
-  p.add_argument("--foot-width", type=float, help="foot width, m (default 0.1)")
+  p.add_argument("--swing", type=number, help="swing duration, s (default 0.5)")
+  p.add_argument("--foot-length", type=number, help="foot length along x, m (default 0.2)")
+  p.add_argument("--foot-width", type=number, help="foot width, m (default 0.1)")
   p.add_argument("--config", help="JSON file overriding any PlanConfig key by name")
   p.add_argument("--out", default="plan-step", help="output folder (default ./plan-step)")
   p.set_defaults(func=_plan_step)
@@ -111,14 +110,14 @@ def build_parser():
                  "(the MJX thor_lite; push space)")
   p.add_argument("--space", choices=("push", "dcm"), help="sweep space (default push)")
   p.add_argument("--directions", type=int, help="number of directions over 360 deg (default 72)")
-  p.add_argument("--magnitude", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
+  p.add_argument("--magnitude", type=number, nargs=3, metavar=("MIN", "MAX", "N"),
                  help="push magnitudes, N (default 0 400 41)")
-  p.add_argument("--offset", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
+  p.add_argument("--offset", type=number, nargs=3, metavar=("MIN", "MAX", "N"),
                  help="initial DCM offsets, m (dcm space; default 0 0.4 41)")
-  p.add_argument("--duration", type=float, nargs="+", help="push durations, s (default 0.25)")
-  p.add_argument("--onset", type=float, nargs="+", help="push onsets, s (default 0.1)")
-  p.add_argument("--horizon", type=float, help="rollout length, s (default 5)")
-  p.add_argument("--dt", type=float, help="control period, s (default 0.005)")
+  p.add_argument("--duration", type=number, nargs="+", help="push durations, s (default 0.25)")
+  p.add_argument("--onset", type=number, nargs="+", help="push onsets, s (default 0.1)")
+  p.add_argument("--horizon", type=number, help="rollout length, s (default 5)")
+  p.add_argument("--dt", type=number, help="control period, s (default 0.005)")
   p.add_argument("--max-steps", type=int, help="steps a rollout may take (default 2)")
   p.add_argument("--chunk", type=int, help="scenarios per chunk (default: from memory)")
   p.add_argument("--backend", choices=("jax", "warp"),
@@ -143,7 +142,7 @@ def build_parser():
   p.add_argument("--out", default="compare.png", help="output PNG (default ./compare.png)")
   p.set_defaults(func=_compare)
 
-  from dcmjax import simulate, tune
+  from dcmjax import experiment, simulate, tune
   simulate.add_parser(sub)
   tune.add_parser(sub)
 
@@ -153,25 +152,32 @@ def build_parser():
                      "up to 75 N, with and without the DOB (Fig. 6, 7); step-forward: 140 N "
                      "forward for 0.25 s, recovered by a reactive step (Fig. 9, 10); "
                      "step-diagonal: 120 N forward + 110 N left (Fig. 11, 12).")
-  p.add_argument("name", help="dob, step-forward or step-diagonal")
+  p.add_argument("name", choices=experiment.EXPERIMENTS, help="dob, step-forward or step-diagonal")
   p.add_argument("--out", default="experiment", help="output folder (default ./experiment)")
   p.add_argument("--video", metavar="FILE", help="step experiments: also render the rollout "
                  "to FILE (.gif; .mp4 needs ffmpeg)")
   p.add_argument("--gains", metavar="FILE", help="a gains.json from `dcmjax tune` to run with "
                  "instead of the paper's gains")
-  p.set_defaults(func=lambda args: __import__("dcmjax.experiment").experiment.run(
-      args.name, args.out, args.video, args.gains))
+  p.set_defaults(func=_experiment)
   return parser
 
 
 def main(argv=None):
-  args = build_parser().parse_args(argv)
+  """Runs a subcommand; returns the exit status: 0, 2 for bad input (one line on stderr),
+  130 for Ctrl-C (one line, saying how to resume where the work can be)."""
+  try:
+    args = build_parser().parse_args(argv)
+  except SystemExit as e:  # --help, or argparse's one-line error
+    return e.code
   _enable_compilation_cache()
   try:
     args.func(args)
   except ValueError as e:
     print(f"dcmjax {args.command}: error: {e}", file=sys.stderr)
     return 2
+  except KeyboardInterrupt as e:
+    print(f"dcmjax {args.command}: {str(e) or 'interrupted'}", file=sys.stderr)
+    return 130
   return 0
 
 

@@ -382,13 +382,17 @@ def _dob_figure(config, outcome, series, deadband, path):
 
 
 def _handler(args):
-  from dcmjax import cli
   from dcmjax import config as config_lib
+  from dcmjax import inputs
 
   pushes = None if args.push is None else tuple(tuple(p) for p in args.push)
   overrides = {"model": args.model, "pushes": pushes, "horizon": args.horizon,
                "dt": args.dt, "max_steps": args.max_steps, "ldot_noise": args.noise}
-  config = cli._load_config(SimulateConfig, args.config, overrides)
+  config = inputs.load_config(SimulateConfig, args.config, overrides)
+  if args.out:
+    inputs.check_output(args.out, folder=True)
+  if args.video is not None:
+    inputs.check_video(args.video)
   if args.gains is not None:
     config = config_lib.with_gains(config, args.gains)
   run(config, args.out, args.video)
@@ -396,6 +400,7 @@ def _handler(args):
 
 def add_parser(subparsers):
   """Registers the `simulate` subcommand on an argparse subparsers object; returns its parser."""
+  from dcmjax.inputs import finite_float
   p = subparsers.add_parser(
       "simulate", help="one closed-loop push-recovery scenario (Fig. 10/12)",
       description="Runs one closed-loop push-recovery scenario from quiet double stance "
@@ -405,14 +410,15 @@ def add_parser(subparsers):
   p.add_argument("--model", default=None, metavar="{lip,humanoid}",
                  help="plant: lip, the reduced-order model (default), or humanoid, the MJX "
                  "thor_lite")
-  p.add_argument("--push", type=float, nargs=4, action="append",
+  p.add_argument("--push", type=finite_float, nargs=4, action="append",
                  metavar=("MAG", "DIR_DEG", "ONSET", "DURATION"),
                  help="a push: magnitude N, direction deg (0 forward, 90 left), onset s, "
                  "duration s; repeat for several (default: 120 0 0.1 0.25 and 110 90 0.1 0.25)")
-  p.add_argument("--horizon", type=float, help="simulated time, s (default 5)")
-  p.add_argument("--dt", type=float, help="control period, s (default 0.005)")
+  p.add_argument("--horizon", type=finite_float, help="simulated time, s (default 5)")
+  p.add_argument("--dt", type=finite_float, help="control period, s (default 0.005)")
   p.add_argument("--max-steps", type=int, help="most reactive steps (default 2)")
-  p.add_argument("--noise", type=float, help="std of the l̇ measurement noise, N (default 0)")
+  p.add_argument("--noise", type=finite_float,
+                 help="std of the l̇ measurement noise, N (default 0)")
   p.add_argument("--gains", metavar="FILE", help="a gains.json from `dcmjax tune`: its values "
                  "replace the PI gains, the DOB's, Q, R, C and the trigger margin")
   p.add_argument("--config", help="JSON file overriding any SimulateConfig key by name")

@@ -92,15 +92,17 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
   monkeypatch.setattr(capture.rollout, "rollout", interrupted)
   with pytest.raises(KeyboardInterrupt):
     capture.run(config, str(tmp_path / "part.npz"), progress=False)
-  assert sorted(os.listdir(tmp_path / "part.npz.chunks")) == ["chunk_00000.npz", "manifest.json"]
+  assert sorted(os.listdir(tmp_path / "part.npz.chunks")) == ["chunk_00000.npz", "config.json",
+                                                               "manifest.json"]
   monkeypatch.setattr(capture.rollout, "rollout", real)
-  resumed = capture.run(config, str(tmp_path / "part.npz"), progress=False)
-  for key, value in whole.items():
-    np.testing.assert_array_equal(resumed[key], value, err_msg=key)
   # A different config cannot reuse those chunks.
   with pytest.raises(ValueError, match="different config"):
     capture.run(capture.CaptureConfig(directions=4, magnitude=(100.0, 300.0, 3), horizon=2.0,
                                       chunk=4), str(tmp_path / "part.npz"), progress=False)
+  resumed = capture.run(config, str(tmp_path / "part.npz"), progress=False)
+  for key, value in whole.items():
+    np.testing.assert_array_equal(resumed[key], value, err_msg=key)
+  assert not os.path.exists(tmp_path / "part.npz.chunks")  # the map written, its chunks go
 
 
 @pytest.mark.parametrize("args, message", [

@@ -3,6 +3,7 @@
 import json
 import os
 
+from dcmjax import inputs
 from dcmjax.tune.check import check_gains_file
 from dcmjax.tune.problem import DEFAULTS
 from dcmjax.tune.run import run
@@ -19,6 +20,11 @@ def _check_line(check_result: dict, names) -> str:
 
 
 def _handler(args):
+  if args.evaluations is not None and not args.baselines:
+    raise ValueError("--evaluations: sets the baselines' budget; add --baselines to run them")
+  if args.check and args.baselines:
+    raise ValueError("--baselines: --check tunes nothing, so there is nothing to compare them to")
+  inputs.check_output(args.out, folder=True)
   if args.check:
     os.makedirs(args.out, exist_ok=True)
     plants = (args.model,) + tuple(m for m in args.check_on or () if m != args.model)
@@ -63,8 +69,9 @@ def add_parser(subparsers):
                  "pushes (default 0)")
   p.add_argument("--baselines", action="store_true", help="also run CMA-ES and random search "
                  "on the same rollout budget and plot DIR/compare.png")
-  p.add_argument("--evaluations", type=int, help="loss evaluations of each baseline (default: "
-                 "as many as the gradient method made)")
+  p.add_argument("--evaluations", type=inputs.positive_int,
+                 help="loss evaluations of each baseline (default: as many as the gradient "
+                 "method made)")
   p.add_argument("--check-on", action="append", choices=tuple(DEFAULTS), metavar="{lip,humanoid}",
                  help="also check on this plant's true closed loop (repeatable), e.g. gains "
                  "tuned on lip checked on the humanoid")
