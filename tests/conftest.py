@@ -1,5 +1,10 @@
-"""Shared test set-up: float64 available, JAX's persistent compilation cache on, and the
-humanoid's closed-loop runs that several test files read (one compiled program)."""
+"""Shared test set-up: float64 available, and the humanoid's closed-loop runs that several
+test files read (one compiled program).
+
+JAX's persistent compilation cache is on only where DCMJAX_JAX_CACHE names its folder
+(then reruns skip compiling): in a long suite, XLA:CPU has aborted while serialising a
+large humanoid program for the cache, and within one run the compiled programs are
+shared in memory anyway."""
 
 import json
 import os
@@ -10,9 +15,9 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("DCMJAX_JAX_CACHE", os.path.expanduser("~/.cache/dcmjax/jax")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+if os.environ.get("DCMJAX_JAX_CACHE"):
+  jax.config.update("jax_compilation_cache_dir", os.environ["DCMJAX_JAX_CACHE"])
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 sys.path.insert(0, os.path.dirname(__file__))
 
 HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")

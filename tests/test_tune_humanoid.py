@@ -103,6 +103,15 @@ def test_forward_gradient_agrees_with_central_differences(standing, at_paper):
     assert g[space.names.index(name)] == 0.0, name
 
 
+def test_a_baseline_runs_on_the_humanoid(standing):
+  """`baseline` (CMA-ES, random search) evaluates the humanoid's loss (the forward program
+  of the loss test above): its first point is the paper's gains."""
+  loss, params0, problem, space = standing
+  best, hist = tune.baseline("random", problem, space, 1)
+  assert hist.rollouts.tolist() == [problem.size]
+  np.testing.assert_allclose(hist.loss[0], float(loss(params0)), rtol=1e-6)
+
+
 def test_reverse_mode_agrees_with_forward_mode(standing, at_paper):
   """`jax.grad` of the loss (reverse mode, through MJX's one-iteration contact solver and
   the closed loop's checkpointed scan) against the forward-mode gradient."""
@@ -130,20 +139,6 @@ def test_no_nan_where_a_rollout_falls(standing):
   assert float(terms.fall[0]) > 1e3 * float(terms.fall[1])
 
 
-@pytest.fixture
-def no_cache_writes():
-  """No writes to JAX's persistent compilation cache during one test (nothing compiles
-  for 1e9 s). In the full suite (CI, cold cache) XLA:CPU crashed twice (a segfault,
-  then an abort) serialising the check's humanoid rollout for the cache, inside
-  `executable.serialize()`; this file alone passes with writes on. A workaround, not
-  a fix: the cause is not found."""
-  before = jax.config.jax_persistent_cache_min_compile_time_secs
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
-  yield
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
-
-
-@pytest.mark.usefixtures("no_cache_writes")
 def test_run_writes_gains_results_and_the_check(tmp_path, standing):
   out = str(tmp_path / "tune")
   # x64 is on (conftest): the humanoid's parts run in float32 all the same.
