@@ -20,10 +20,10 @@ summary.json, per run:
 
 `step-forward` (Sec. V-B.2, Fig. 9 and 10): 140 N forward on the pelvis for
 0.25 s; `step-diagonal` (Fig. 11 and 12): 120 N forward plus 110 N to the
-left, together for 0.25 s. Both from quiet stance, pushed at 0.3 s, over a
-5 s horizon, on the full loop (`dcmjax.simulate` with model humanoid: the
-trigger, the step QPs replanned during the swing, the trajectory, the PI law
-with the DOB, and `dcmjax.wholebody`). They write `summary.json` (the
+left, together for 0.25 s. Both from quiet stance, pushed at 0.3 s, over
+`HORIZON` (7 s, as the dob experiment), on the full loop (`dcmjax.simulate`
+with model humanoid: the trigger, the step QPs replanned during the swing,
+the trajectory, the PI law with the DOB, and the whole-body controller). They write `summary.json` (the
 contract above, with `steps` the steps taken: `foot`, `position` where it
 landed, `start_position` where it stood before, `time` of heel strike, s;
 and `momentum_rate_error_rms`, N per axis: the measured momentum rate less
@@ -44,11 +44,11 @@ import os
 import numpy as np
 
 EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
-# (magnitude N, direction rad, onset s, duration s): four pelvis pushes, the largest 75 N,
-# over the step experiments' horizon (so that the three share one compiled program).
-DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 1.5, 0.3), (50.0, np.pi, 2.5, 0.3),
-              (60.0, np.pi / 2, 3.5, 0.3))
-DOB_HORIZON = 5.0
+# (magnitude N, direction rad, onset s, duration s): four pelvis pushes, the largest 75 N.
+DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 2.0, 0.3), (50.0, np.pi, 3.5, 0.3),
+              (60.0, np.pi / 2, 5.0, 0.3))
+# One horizon for the three experiments, so that they share one compiled program.
+HORIZON = 7.0
 
 
 def _summary(outcome, series, dt):
@@ -87,7 +87,7 @@ def run_dob(out_dir: str, gains: str | None = None) -> dict:
     runs, outcomes = {}, {}
     for name, k_d in (("with_dob", params.dob.k_d), ("without_dob", 0.0 * params.dob.k_d)):
       outcome, rec = rollout.rollout(plant, params._replace(dob=params.dob._replace(k_d=k_d)),
-                                     scenario, DOB_HORIZON, record=True)
+                                     scenario, HORIZON, record=True)
       outcomes[name] = jax.tree.map(np.asarray, outcome)
       runs[name] = {k: np.asarray(v)[0] for k, v in rec._asdict().items()}
   dt = float(plant.robot.dt)
@@ -144,7 +144,6 @@ def _figures(runs, out_dir):
 # (magnitude N, direction deg, onset s, duration s)
 STEP_PUSHES = {"step-forward": ((140.0, 0.0, 0.3, 0.25),),
                "step-diagonal": ((120.0, 0.0, 0.3, 0.25), (110.0, 90.0, 0.3, 0.25))}
-STEP_HORIZON = 5.0
 
 
 def _rms(error, rows):
@@ -157,7 +156,7 @@ def run_step(name: str, out_dir: str, video: str | None = None,
   from dcmjax import simulate
 
   config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
-                                   horizon=STEP_HORIZON)
+                                   horizon=HORIZON)
   if gains is not None:
     config = config_lib.with_gains(config, gains)
   outcome, series = simulate.run(config, out_dir, video)

@@ -25,11 +25,11 @@ HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
 
 @pytest.fixture(scope="session")
 def humanoid_runs(tmp_path_factory):
-  """The humanoid's closed loop, 5 s, one robot: the paper's three experiments through the
-  CLI (`dcmjax experiment`), and quiet standing (`dcmjax.simulate`). All four run one
+  """The humanoid's closed loop, `experiment.HORIZON` (7 s), one robot: the paper's three
+  experiments through the CLI (`dcmjax experiment`), and quiet standing (`dcmjax.simulate`). All four run one
   compiled rollout: the same plant, batch, horizon and padded push schedule, the gains
   traced. {name: (folder, summary or None, series)}."""
-  from dcmjax import cli, simulate
+  from dcmjax import cli, experiment, simulate
 
   out = {}
   with jax.enable_x64(False):  # the humanoid runs in float32
@@ -45,7 +45,7 @@ def humanoid_runs(tmp_path_factory):
                     if k in ("t", "feet", "contact", "configuration", "push", "com")}
       out[name] = (folder, summary, series)
     config = simulate.SimulateConfig(model="humanoid", pushes=((0.0, 0.0, 0.3, 0.25),),
-                                     horizon=5.0)
+                                     horizon=experiment.HORIZON)
     outcome, series = simulate.simulate(config)
   out["standing"] = (None, outcome, series)
   return out

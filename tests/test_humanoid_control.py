@@ -7,14 +7,14 @@ from dcmjax import experiment
 from envs import push
 
 
-def test_standing_five_seconds_drifts_under_a_centimetre(humanoid_runs):
+def test_standing_seven_seconds_drifts_under_a_centimetre(humanoid_runs):
   _, outcome, s = humanoid_runs["standing"]
   com = s["com"]
   drift = np.max(np.linalg.norm(com[:, :2] - com[0, :2], axis=-1))
   # The measured momentum rate against the rate the contact forces were to realise
   # (the whole-body controller's tracking), after the first control step.
   rms = np.sqrt(np.mean((s["ldot"][1:] - s["realised_rate"][1:]) ** 2, axis=0))
-  print(f"\nstanding 5 s: CoM drift {100 * drift:.2f} cm; momentum-rate tracking rms "
+  print(f"\nstanding 7 s: CoM drift {100 * drift:.2f} cm; momentum-rate tracking rms "
         f"{np.round(rms, 2)} N")
   assert bool(outcome["recovered"]) and int(outcome["steps"]) == 0
   assert drift < 0.01
@@ -28,7 +28,7 @@ def test_dob_experiment_writes_the_summary_contract(humanoid_runs):
   # each, from the step's start time, which the float32 plant accumulates).
   dt = 0.008
   schedule = push.make_schedule(*zip(*experiment.DOB_PUSHES))
-  times = np.concatenate([[0.0], np.cumsum(np.full(int(round(experiment.DOB_HORIZON / dt)) - 1,
+  times = np.concatenate([[0.0], np.cumsum(np.full(int(round(experiment.HORIZON / dt)) - 1,
                                                    dt, np.float32), dtype=np.float32)])
   impulse = sum(np.asarray(push.force(schedule, t)) for t in times.astype(np.float32)) * dt
   for run in ("with_dob", "without_dob"):
