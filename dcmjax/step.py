@@ -32,9 +32,58 @@ J separates by axis once p is fixed. So:
 
 The budget is a static iteration count, so `solve_step` jits, vmaps and
 reverse-differentiates; each search ends with a Newton step, whose derivative
-at convergence is the exact implicit derivative of the optimum. The
-certificate is the Frank–Wolfe gap max_i ∇V(p)·(p − q_i), an upper bound on
-J(plan) − J*; `converged` is gap ≤ eps^(2/3)·(J + scale).
+at convergence is the exact implicit derivative of the optimum.
+
+Range. The search runs relative to the stance with lengths and weights divided
+by powers of two (exact, so no digit of the plan changes) and with a capped at
+a_cap = float_max^0.3 (4e11 in float32): a² would overflow float32 past
+ωT ≈ 44, and J (up to ~1e57 m² at ωT = 50, ξ0 a kilometre away, C = 1e8) past
+less. Above a_cap the capped plan differs by O(1/a_cap) relative where ξ0 is out
+of reach; within reach float cannot resolve r_cmp,0 to the 1/a it needs anyway,
+and the certificate, which uses the true a, says so. Where ξ0 lies in the
+polygon and the step 2(ξ0 − stance) is allowed, the plan r_cop,0 = r_cmp,0 =
+r_cmp,f = ξ0 zeroes every residual: optimal, and exact in float, it is returned
+as is.
+
+Certificate. It is computed at the plan as returned: the float numbers
+(r_cop,0, r_cmp,0, r_cmp,f), with ξ_f from Eq. 10 and the true a. Per axis write
+the residuals of Eq. 12 as r1 = r_cmp,f − r_cop,0, r2 = r_cmp,0 − r_cop,0 and
+r3 = w + r_cmp,0 − r_cmp,f with w = a(ξ0 − r_cmp,0) (m): each is one or two float
+operations on the plan, so cost = Σ Q r1² + R r2² + C r3² (m² times the weights'
+units, the units of gap too) is accurate to a few ulps even at a = e^50, where
+a(ξ0 − r_cmp,0) and r_cmp,0 − r_cmp,f are 1e21 apart. The lower bound on the
+optimum J* is a partial Lagrangian dual:
+
+  * the polygon is dualised, λ ≥ 0 on the one or two edges nearest the CoP
+    (from the search's CoP slope, dJ/dr_cop,0 with the rest minimised out), and
+    λᵀ(N r_cop − h) is evaluated with the exact edges at the plan;
+  * with the CoP then free, each axis is a convex quadratic in the residual
+    changes ρ over the CMP-offset box d and the step box s. In ρ the cost is
+    Σ g_j ρ_j + w_j ρ_j² (diagonal, no a), and the boxes are δd = ρ2 and
+    δs = ν·ρ with ν = (1 − 2b, 2b − 1, −2b), b = 1/a: no a there either. Its
+    minimum is the least of its 9 faces' (d and s each free, at the lower or at
+    the upper bound) whose minimisers lie in the box, each face's value a dual
+    one, −Σ (g_j + μ ν_j)²/(4 w_j) − μ c, valid for any multiplier μ.
+
+Everything is in differences from the plan, so nothing large cancels; the
+rounding of the residuals (a's relative error, (ωT + 4)·u, included), of the
+CoP's distances to the edges and of the gradient g is bounded explicitly, a
+quarter of each w_j held back to absorb the last. gap = J − (lower bound) is
+then an upper bound on J(plan) − J* in the precision used; and J* ≥ 0, so
+gap ≤ J(plan) too. `converged` is
+
+    gap ≤ 2.5e-4 · (cost − gap) + Σ_j w_j (16 ε L_j)²,
+
+L_j the largest |position| in residual j (r_cmp,f, r_cop,0 for Q; r_cmp,0, r_cop,0
+for R; r_cmp,0, r_cmp,f for C), ε the float's epsilon: 1e-3 relative with a
+margin of 4, or each residual within 16 ulps of its own positions where J* = 0.
+The floor does not grow with a: where float cannot place r_cmp,0 finely enough
+for the C term (at ωT = 50 with ξ0 within reach the optimal r_cmp,0 lies ~1e-22 m
+from ξ0) the plan is not converged.
+Nor is one that violates a constraint by more than 16 ulps, whose J or gap does
+not fit the float (then reported as its largest value), or with ωT ≥ 80. All
+outputs are finite for finite input. J/σ² and the like are computed with one
+power-of-two scale σ, so nothing overflows inside.
 
 Shapes below are for one problem; use `jax.vmap(solve_step)` for a batch.
 """
@@ -90,9 +139,12 @@ class StepPlan(NamedTuple):
     cmpf: (2,) r_cmp,f, m.
     footstep: (2,) the recovery footstep, m.
     xi_f: (2,) DCM at heel strike (Eq. 10), m.
-    cost: () J of Eq. 12 at this plan.
-    gap: () Frank–Wolfe gap, an upper bound on cost − optimal cost.
-    converged: () bool, gap within tolerance.
+    cost: () J of Eq. 12 at this plan (ξ_f by Eq. 10); the float's largest value
+      where J does not fit it.
+    gap: () an upper bound on cost − J*, the optimal cost, in the precision used
+      (see the module docstring); the float's largest value where it does not fit.
+    converged: () bool: the plan is feasible and optimal to 1e-3 relative, or to
+      rounding where J* = 0 (the module docstring has the test).
     beta: (N,) CoP weights on the corners (Eq. 13).
   """
   cop: jax.Array
@@ -113,11 +165,12 @@ class _Reduced(NamedTuple):
   r2 = d                                  (r_cmp,0 − r_cop,0, weight R)
   r3 = β − e,  β = a(ξ0 − p − d) + 2(p + d)  (ξ_f − r_cmp,f, weight C)
 
-  Fields are (2,) arrays over x, y; a = e^{ωT} is a scalar. Everything below
-  is written so that float32 loses no digits to cancellation: the weights are
-  badly scaled (1e-3..10 times a² up to ~600) in practice. The fields after
-  the box bounds depend on the weights and a only, so `_reduce` computes them
-  once for all of a solve's `_inner` calls.
+  Fields are (2,) arrays over x, y; a = e^{ωT} is a scalar (capped by the
+  caller, see `_search`). Everything below is written so that float32 loses
+  no digits to cancellation: the weights are badly scaled (1e-3..10 times a²
+  up to ~600) in practice. The fields after the box bounds depend on the
+  weights and a only, so `_reduce` computes them once for all of a solve's
+  `_inner` calls.
   """
   Q: jax.Array
   R: jax.Array
@@ -151,9 +204,8 @@ def _safe_div(num, den):
   return num / jnp.where(den > 0, den, 1.0)
 
 
-def _reduce(problem: StepProblem) -> _Reduced:
+def _reduce(problem: StepProblem, a) -> _Reduced:
   Q, R, C = problem.Q, problem.R, problem.C
-  a = jnp.exp(problem.omega * problem.swing_time)
   A = 2.0 - a
   twice = 2.0 * problem.stance
   e_lo, e_hi = problem.step_min + twice, problem.step_max + twice
@@ -305,16 +357,9 @@ def _pick(flag, a, b):
   return jax.tree.map(lambda x, y: jnp.where(flag, x, y), a, b)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations", "boundary"))
-def _solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") -> StepPlan:
-  dtype = jnp.result_type(problem.xi0)
-  # Work relative to the stance point: smaller numbers, less float32 rounding.
-  origin = problem.stance
-  corners = polygon.fill_masked(problem.corners, problem.corner_mask) - origin
-  xi0 = problem.xi0 - origin
-  m = _reduce(problem._replace(xi0=xi0, stance=jnp.zeros_like(origin)))
+def _search(m: _Reduced, corners, iterations: int, boundary: str):
+  """The CoP minimising V over the polygon `corners` (N, 2) and its `_Inner`."""
   search = functools.partial(_line_search, m, iterations=iterations)
-
   n = corners.shape[0]
   rows = [corners[i] for i in range(n)]  # reductions over corners written out (XLA:CPU)
   lo, hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
@@ -360,28 +405,422 @@ def _solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") -
   else:
     raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
   inside = polygon.signed_distance(interior, corners) <= 0
-  p = jnp.where(inside, interior, p)
-  inner = _pick(inside, at_interior, inner)
-  cost = inner.cost[0] + inner.cost[1]
+  return jnp.where(inside, interior, p), _pick(inside, at_interior, inner)
+
+
+def _power_of_two_above(x):
+  """A power of two in (x, 4x] for finite x > 0: dividing by it loses no digits.
+
+  The exponent bits of x, plus one: cheaper than frexp and ldexp on XLA:CPU.
+  """
+  info = jnp.finfo(x.dtype)
+  bits = jnp.dtype(f"int{info.bits}")
+  mantissa = info.nmant
+  exponent = jax.lax.bitcast_convert_type(x, bits) >> mantissa
+  exponent = jnp.minimum(exponent + 1, 2 * info.maxexp - 2)   # stays finite
+  return jax.lax.bitcast_convert_type(exponent << mantissa, x.dtype)
+
+
+def _growth(problem: StepProblem):
+  """(ωT, a = e^{ωT}, 1/a), with a kept finite: e^{ωT} overflows float32 past ωT ≈ 88."""
+  dtype = jnp.result_type(problem.xi0)
+  omega_t = problem.omega * problem.swing_time
+  largest = float(np.log(np.finfo(dtype).max)) - 1.0
+  return omega_t, jnp.exp(jnp.minimum(omega_t, largest)), jnp.exp(-omega_t)
+
+
+def _normalised(problem: StepProblem, corners):
+  """The problem relative to the stance, lengths and weights divided by powers of two.
+
+  The plan scales exactly with the lengths and does not depend on the
+  weights' scale, so this changes no digit of it; it keeps J, V'' and the
+  slopes of `_line_search` inside float32's range (J up to ~1e50 m² at ωT = 50,
+  ξ0 a kilometre away). Returns (problem, corners, length, origin, weight).
+  """
+  origin = problem.stance
+  xi0 = problem.xi0 - origin
+  corners = corners - origin
+  sg = jax.lax.stop_gradient
+  tiny = jnp.finfo(xi0.dtype).tiny
+  extent = functools.reduce(jnp.maximum, [
+      jnp.max(jnp.abs(sg(xi0))), jnp.max(jnp.abs(sg(corners))),
+      jnp.max(sg(problem.cmp_offset_max)), jnp.max(jnp.abs(sg(problem.step_min))),
+      jnp.max(jnp.abs(sg(problem.step_max)))])
+  length = _power_of_two_above(jnp.maximum(extent, tiny))
+  weight = _power_of_two_above(jnp.maximum(sg(jnp.max(jnp.stack(
+      [problem.Q, problem.R, problem.C]))), tiny))
+  scaled = problem._replace(
+      xi0=xi0 / length, stance=jnp.zeros_like(origin), corners=corners / length,
+      cmp_offset_max=problem.cmp_offset_max / length, step_min=problem.step_min / length,
+      step_max=problem.step_max / length, Q=problem.Q / weight, R=problem.R / weight,
+      C=problem.C / weight)
+  return scaled, corners / length, length, origin, weight
+
+
+# --- The certificate ---------------------------------------------------------------------
+#
+# In the box coordinates (p, d, s) of one axis, p = r_cop,0, d = r_cmp,0 − r_cop,0 and
+# s = footstep − stance, the residuals of Eq. 12 are r = M (p, d, s) + const with
+#
+#   M = [[−2, −1, 1], [0, 1, 0], [A, A, −1]],   A = 2 − a,   det M = a,
+#
+# and M⁻¹ = [[−b, b − 1, −b], [0, 1, 0], [1 − 2b, 2b − 1, −2b]], b = 1/a ∈ (0, 1]. A move
+# of the plan moves the residuals by ρ = M δ, and back: δp = κ·ρ, δd = ρ2, δs = ν·ρ with
+# κ = (−b, b − 1, −b) and ν = (1 − 2b, 2b − 1, −2b), both free of a. Everything below is
+# elementwise on (2,) per-axis arrays, with sums over residuals and faces written out:
+# XLA:CPU runs reductions over small trailing axes as separate, slow kernels under vmap.
+
+TOLERANCE = 2.5e-4  # converged: gap ≤ TOLERANCE · (cost − gap) + the rounding floor
+FLOOR_ULPS = 16     # the rounding floor: each residual moved by this many ulps of its positions
+
+
+def _ratio(num, den):
+  """num/den for den ≥ 0, with 0/0 = 0 and x/0 = ±inf (an unbounded direction)."""
+  safe = jnp.where(den > 0, den, 1.0)
+  return jnp.where(den > 0, num / safe, jnp.where(num == 0, 0.0, jnp.sign(num) * jnp.inf))
+
+
+def _box_minimum(g, w, b, box, tol):
+  """A lower bound on min over p ∈ ℝ, d ∈ [d_lo, d_hi], s ∈ [s_lo, s_hi] of Σ_j g_j ρ_j + w_j ρ_j².
+
+  ρ = M δ (see above); g, w per residual j, (2,) per axis; box = (d_lo, d_hi,
+  s_lo, s_hi), tol = (d, s). A convex quadratic's minimum over a box is the
+  least of its faces' minima whose minimisers lie in the box (to `tol`): 9
+  faces, d and s each free, at its lower or at its upper bound; p is free. On a
+  face ρ2 = δd is pinned where d is fixed, and ν·ρ = δs is one constraint where
+  s is fixed, whose minimum is the dual value −Σ (g_j + μ ν_j)²/(4 w_j) − μ c: a
+  lower bound for any μ, so rounding in μ costs tightness, not validity. A zero
+  weight leaves its ρ_j free, unbounded unless ν pins it: such a face is −inf,
+  or left out where the unbounded ρ_j moves a free d or s out of the box.
+  Returns (2,); −inf where no face counts.
+  """
+  u = 0.5 * jnp.finfo(g[0].dtype).eps
+  tiny = jnp.finfo(g[0].dtype).tiny
+  nu = (1 - 2 * b, 2 * b - 1, -2 * b)
+  d_lo, d_hi, s_lo, s_hi = box
+  zero = [wj == 0 for wj in w]
+  half_inv = [jnp.where(z, 0.0, 0.5 / jnp.where(z, 1.0, wj)) for z, wj in zip(zero, w)]
+
+  def minimise(h, j):
+    """argmin and min of h ρ + w_j ρ²: −h/(2w), −h²/(4w); a zero weight: 0 or ∓inf."""
+    unbounded = zero[j] & (h != 0)
+    rho = jnp.where(unbounded, -jnp.sign(h) * jnp.inf, -h * half_inv[j])
+    return rho, jnp.where(unbounded, -jnp.inf, -0.5 * h * h * half_inv[j])
+
+  free = [minimise(g[j], j) for j in range(3)]
+  # A zero-weight residual that ν meets is fixed by the constraint ν·ρ = c, and fixes
+  # μ = −g_j/ν_j (the first such j).
+  pins = [z & (n != 0) for z, n in zip(zero, nu)]
+
+  def first_pin(idx):
+    taken, mu, firsts = False, 0.0, {}
+    for j in idx:
+      firsts[j] = pins[j] & ~taken
+      taken = taken | pins[j]
+      mu = jnp.where(firsts[j], -g[j] / jnp.where(firsts[j], nu[j], 1.0), mu)
+    nu_first = sum(jnp.where(firsts[j], nu[j], 0.0) for j in idx)
+    return taken, mu, firsts, jnp.where(taken, nu_first, 1.0)
+
+  pin_d_free, pin_d_fixed = first_pin([0, 1, 2]), first_pin([0, 2])
+  spread13 = nu[0]**2 * 2 * half_inv[0] + nu[2]**2 * 2 * half_inv[2]
+  pull13 = nu[0] * g[0] * 2 * half_inv[0] + nu[2] * g[2] * 2 * half_inv[2]
+  spread2, pull2 = nu[1]**2 * 2 * half_inv[1], nu[1] * g[1] * 2 * half_inv[1]
+  best = None
+  for d_pin in (None, d_lo, d_hi):
+    idx = [0, 1, 2] if d_pin is None else [0, 2]
+    const = 0.0 if d_pin is None else d_pin * (g[1] + w[1] * d_pin)
+    for c in (None, s_lo, s_hi):
+      if c is None:
+        rho = {j: free[j][0] for j in idx}
+        terms = [free[j][1] for j in idx]
+        value = sum(terms) + const
+        size = jnp.abs(const)
+      else:
+        pinned, mu_pin, firsts, nu_first = pin_d_free if d_pin is None else pin_d_fixed
+        if d_pin is not None:
+          c = c - nu[1] * d_pin
+        spread = spread13 + (spread2 if d_pin is None else 0.0)
+        pull = pull13 + (pull2 if d_pin is None else 0.0)
+        mu = jnp.where(pinned, mu_pin, -(2 * c + pull) / jnp.maximum(spread, tiny))
+        rho, terms = {}, []
+        for j in idx:
+          rho[j], term = minimise(jnp.where(firsts[j], 0.0, g[j] + mu * nu[j]), j)
+          terms.append(term)
+        # The pinned ρ_j closes the constraint; its term g_j ρ_j is exact up to μ's
+        # rounding.
+        solved = (c - sum(jnp.where(firsts[j], 0.0, nu[j] * rho[j]) for j in idx)) / nu_first
+        for j in idx:
+          rho[j] = jnp.where(firsts[j], solved, rho[j])
+        value = sum(terms) + const - mu * c
+        size = (jnp.abs(const) + jnp.abs(mu * c)
+                + jnp.where(pinned, jnp.abs(mu * nu_first * solved), 0.0))
+      value = value - 8 * u * (size - sum(terms))
+      ok = True
+      if d_pin is None:
+        ok = (rho[1] >= d_lo - tol[0]) & (rho[1] <= d_hi + tol[0])
+      if c is None:
+        d_move = rho[1] if d_pin is None else d_pin
+        ds = nu[0] * rho[0] + nu[1] * d_move + nu[2] * rho[2]
+        ok = ok & (ds >= s_lo - tol[1]) & (ds <= s_hi + tol[1])
+      face = jnp.where(ok & ~jnp.isnan(value), value, jnp.inf)
+      best = face if best is None else jnp.minimum(best, face)
+  return jnp.where(best == jnp.inf, -jnp.inf, best)
+
+
+def _max2(x):
+  return jnp.maximum(x[0], x[1])
+
+
+def _two_difference(a, b):
+  """a − b as hi + lo exactly (Knuth's TwoSum: additions only, so fused multiply-adds
+  cannot break it)."""
+  s = a - b
+  v = s - a
+  return s, (a - (s - v)) - (b + v)
+
+
+def _split(x):
+  """x = hi + lo exactly, hi with half the significand: a product of two his is exact."""
+  info = jnp.finfo(x.dtype)
+  bits = jnp.dtype(f"int{info.bits}")
+  keep = ~((1 << ((info.nmant + 2) // 2)) - 1)
+  hi = jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, bits) & keep, x.dtype)
+  return hi, x - hi
+
+
+def _cross_from_corners(cop, q0, q1):
+  """cross(cop − q0, cop − q1), m², to ~u of itself plus 2^-8 u |cop − q0| |cop − q1|.
+
+  The CoP's distance inside an edge times its length. For a CoP on the edge the
+  two products cancel; the plain formula rounds by ~u |v1| |v2|, which a large
+  multiplier turns into the whole gap. Returns (value, bound on its error).
+  """
+  u = 0.5 * jnp.finfo(cop.dtype).eps
+  (ax, ax_lo), (ay, ay_lo) = _two_difference(cop[0], q0[0]), _two_difference(cop[1], q0[1])
+  (bx, bx_lo), (by, by_lo) = _two_difference(cop[0], q1[0]), _two_difference(cop[1], q1[1])
+  (axh, axl), (ayh, ayl), (bxh, bxl), (byh, byl) = _split(ax), _split(ay), _split(bx), _split(by)
+  main = axh * byh - ayh * bxh                                      # exact products
+  rest = (axh * byl + axl * byh + axl * byl) - (ayh * bxl + ayl * bxh + ayl * bxl)
+  low = (ax_lo * by - ay_lo * bx) + (ax * by_lo - ay * bx_lo)
+  c = main + (rest + low)
+  size = jnp.sqrt((ax * ax + ay * ay) * (bx * bx + by * by))
+  return c, 3 * u * jnp.abs(c) + u * size / 256
+
+
+def _certificate(problem: StepProblem, corners, omega_t, a, b, cop, cmp0, cmpf, slope):
+  """(gap, converged) of the plan (cop, cmp0, cmpf): see the module docstring.
+
+  `slope` (2,) is the search's dJ/dr_cop,0 with r_cmp,0 − r_cop,0 and the footstep
+  minimised out, an estimate of the polygon's multipliers: any estimate keeps the
+  bound valid, a good one makes it tight.
+  """
+  dtype = cop.dtype
+  fin = jnp.finfo(dtype)
+  u = 0.5 * fin.eps
+  Q, R, C = problem.Q, problem.R, problem.C
+  m, stance = problem.cmp_offset_max, problem.stance
+
+  # 1. The plan's residuals (Eq. 10, 12), and bounds on their rounding here.
+  r1, r2 = cmpf - cop, cmp0 - cop
+  dx = problem.xi0 - cmp0
+  w_dcm = jnp.where(dx == 0, 0.0, a * dx)       # a (ξ0 − r_cmp,0), m
+  cf = cmp0 - cmpf
+  r3 = w_dcm + cf
+  da = (jnp.abs(omega_t) + 4) * u               # relative error of a: ωT rounded, then exp
+  e1, e2 = u * jnp.abs(r1), u * jnp.abs(r2)
+  e3 = u * (jnp.abs(r3) + jnp.abs(cf)) + (2 * u + da) * jnp.abs(w_dcm)
+
+  # 2. The plan's d and s, and their boxes relative to it, widened by the rounding of
+  #    d and s (a wider box only lowers the bound).
+  d = r2
+  s1, s2 = cmpf - stance, cmp0 - stance
+  s = s1 + s2
+  widen_d = u * (2 * m + 3 * jnp.abs(d))
+  widen_s = u * (jnp.abs(s) + jnp.abs(s1) + jnp.abs(s2) + jnp.abs(cmpf) + jnp.abs(cmp0)
+                 + 2 * jnp.abs(stance) + jnp.abs(problem.step_max - s)
+                 + jnp.abs(problem.step_min - s))
+  box = (-m - d - widen_d, m - d + widen_d, problem.step_min - s - widen_s,
+         problem.step_max - s + widen_s)
+
+  # 3. One scale σ, a power of two, for every length: J/σ² stays inside float's range.
+  #    A zero-weight residual (a(ξ0 − r_cmp,0) with C = 0 can be 1e20) sets no scale;
+  #    the box sets one only as far as its squares must stay finite.
+  big = functools.reduce(jnp.maximum, [jnp.where(wj > 0, jnp.abs(rj), 0.0) for wj, rj in
+                                       zip((Q, R, C), (r1, r2, r3))])
+  box_scale = 1e-12 * functools.reduce(jnp.maximum, [jnp.abs(x) for x in box])
+  sigma = _power_of_two_above(jnp.maximum(_max2(jnp.maximum(big, box_scale)), fin.tiny))
+  r1, r2, r3, e1, e2, e3 = (jnp.where(wj > 0, x / sigma, 0.0) for wj, x in
+                            zip((Q, R, C, Q, R, C), (r1, r2, r3, e1, e2, e3)))
+  box = tuple(x / sigma for x in box)
+  tol = (8 * u * (jnp.abs(box[0]) + jnp.abs(box[1])), 8 * u * (jnp.abs(box[2]) + jnp.abs(box[3])))
+
+  # 4. The polygon, dualised: multipliers λ ≥ 0 on the one or two edges nearest the CoP
+  #    from the search's CoP slope (at the rounded plan a stiff axis' slope would be
+  #    mostly its rounding times its stiffness), and λᵀ(N p − h) at the plan with the
+  #    exact edges: the CoP's distance inside each, to ~u of itself (`_cross_from_corners`).
+  n = corners.shape[0]
+  rows = [corners[i] for i in range(n)]
+  inf = jnp.full((), jnp.inf, dtype)
+  zero = jnp.zeros((), dtype)
+  first = second = inf
+  n1 = n2 = (zero, zero)
+  ends1 = ends2 = (rows[0], rows[0])
+  for i in range(n):
+    q0, q1 = rows[i], rows[(i + 1) % n]
+    ex, ey = q1[0] - q0[0], q1[1] - q0[1]
+    length = jnp.sqrt(ex * ex + ey * ey)
+    inv = jnp.where(length > 0, 1 / jnp.where(length > 0, length, 1.0), 0.0)
+    normal = (ey * inv, -ex * inv)                         # outward, unit
+    c = (cop[0] - q0[0]) * (cop[1] - q1[1]) - (cop[1] - q0[1]) * (cop[0] - q1[0])
+    inside = jnp.where(length > 0, c * inv, jnp.inf)     # roughly: to choose the edges
+    nearer = inside < first
+    closer = ~nearer & (inside < second)
+    pick = lambda new, one, two: jnp.where(nearer, one, jnp.where(closer, new, two))
+    second = pick(inside, first, second)
+    n2 = tuple(pick(x, y, z) for x, y, z in zip(normal, n1, n2))
+    ends2 = tuple(pick(x, y, z) for x, y, z in zip((q0, q1), ends1, ends2))
+    first = jnp.where(nearer, inside, first)
+    n1 = tuple(jnp.where(nearer, x, y) for x, y in zip(normal, n1))
+    ends1 = tuple(jnp.where(nearer, x, y) for x, y in zip((q0, q1), ends1))
+
+  def distance(ends):
+    q0, q1 = ends
+    e = q1 - q0
+    length = jnp.sqrt(e[0]**2 + e[1]**2)
+    c, error = _cross_from_corners(cop, q0, q1)
+    safe = jnp.where(length > 0, length, 1.0)
+    return c / safe, (error + 4 * u * jnp.abs(c)) / safe
+
+  first, first_err = distance(ends1)
+  second, second_err = distance(ends2)
+  force = -slope / sigma
+  p_lo, p_hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
+  extent = p_hi - p_lo
+  near = 1e-4 * jnp.sqrt(extent[0]**2 + extent[1]**2) + 64 * u * (
+      _max2(jnp.abs(cop)) + _max2(jnp.maximum(jnp.abs(p_lo), jnp.abs(p_hi))))
+  det = n1[0] * n2[1] - n1[1] * n2[0]
+  safe_det = jnp.where(det != 0, det, 1.0)
+  lam1 = (force[0] * n2[1] - force[1] * n2[0]) / safe_det
+  lam2 = (n1[0] * force[1] - n1[1] * force[0]) / safe_det
+  two = (second <= near) & (jnp.abs(det) > 1e-3) & (lam1 >= 0) & (lam2 >= 0)
+  # One edge: the λ that fits the force best where V is flattest, each axis weighed by
+  # 1/V''(p), the curvature of J in p with d and s minimised out on their pieces (times
+  # b², against overflow).
+  at_d = m - jnp.abs(d) <= 1e-3 * m + 16 * u * (jnp.abs(cop) + jnp.abs(cmp0))
+  at_s = jnp.minimum(box[3], -box[2]) <= 1e-3 * (box[3] - box[2]) + 2 * widen_s / sigma + tol[1]
+  W = _safe_div(Q * C, Q + C)
+  B = 1 - 2 * b
+  curv_b = jnp.where(
+      at_d, jnp.where(at_s, 2 * (4 * Q * b**2 + C * B**2), 2 * W),
+      jnp.where(at_s, 2 * b**2 * (4 * Q * R * b**2 + (Q + R) * C * B**2)
+                / jnp.maximum((Q + R) * b**2 + C * B**2, fin.tiny),
+                2 * W * R / jnp.maximum(W * (1 - b)**2 + R * b**2, fin.tiny)))
+  trust = 1 / jnp.maximum(curv_b, fin.tiny)
+  fit = ((trust[0] * force[0] * n1[0] + trust[1] * force[1] * n1[1])
+         / jnp.maximum(trust[0] * n1[0]**2 + trust[1] * n1[1]**2, fin.tiny))
+  one = jnp.where(first <= near, jnp.maximum(fit, 0.0), 0.0)
+  lam1, lam2 = jnp.where(two, lam1, one), jnp.where(two, lam2, 0.0)
+  g_poly = jnp.stack([lam1 * n1[0] + lam2 * n2[0], lam1 * n1[1] + lam2 * n2[1]])
+  finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
+  poly = (lam1 * finite(first + first_err) + lam2 * finite(second + second_err)) / sigma
+
+  # 5. Per axis, the minimum over the box (p free) of the Lagrangian's change
+  #    J(plan + δ) − J(plan) + g_poly δp = Σ_j g_j ρ_j + w_j ρ_j², g = 2 w r + g_poly κ.
+  #    A quarter of the curvature is kept back for the rounding Δ of g, which costs at
+  #    most Δ²/w_j, or Δ |ρ_j| over the box.
+  weights = (Q, R, C)
+  kappa = (-b, b - 1, -b)
+  wr = tuple(wj * rj for wj, rj in zip(weights, (r1, r2, r3)))   # r_j, e_j are 0 where w_j is
+  we = tuple(wj * ej for wj, ej in zip(weights, (e1, e2, e3)))
+  g = tuple(2 * wrj + g_poly * kj for wrj, kj in zip(wr, kappa))
+  delta = tuple(2 * wej + 4 * u * (2 * jnp.abs(wrj) + jnp.abs(g_poly * kj))
+                + jnp.abs(g_poly) * b * da for wrj, wej, kj in zip(wr, we, kappa))
+  box_minimum = _box_minimum(g, tuple(0.75 * wj for wj in weights), b, box, tol)
+  # (The box for Δ keeps p in the polygon's bounding box: it needs no face enumeration.)
+  span_p = _max2(jnp.maximum(jnp.abs(p_lo - cop), jnp.abs(p_hi - cop))) / sigma
+  span_d = jnp.maximum(jnp.abs(box[0]), jnp.abs(box[1]))
+  span_s = jnp.maximum(jnp.abs(box[2]), jnp.abs(box[3]))
+  reach = (2 * span_p + span_d + span_s, span_d,
+           jnp.abs(2 - a) * (span_p + span_d) + span_s)
+  rounding = sum(jnp.minimum(_ratio(dj**2, wj), dj * rj)
+                 for dj, wj, rj in zip(delta, weights, reach))
+  cost = sum(wrj * rj for wrj, rj in zip(wr, (r1, r2, r3)))
+  per_axis = rounding - jnp.minimum(box_minimum, 0.0) + 4 * da * cost
+  gap = poly + per_axis[0] + per_axis[1]
+  # J* ≥ 0, so J itself (rounded up) bounds J − J* too: the bound for a plan of zero
+  # residuals.
+  cost_hi = sum(wej * (2 * jnp.abs(rj) + ej) for wej, rj, ej in zip(we, (r1, r2, r3), (e1, e2, e3)))
+  cost, cost_hi = cost[0] + cost[1], cost_hi[0] + cost_hi[1]
+  gap = jnp.minimum(gap, cost * (1 + 4 * u + 4 * da) + cost_hi)
+
+  # 6. The plan must meet the constraints to rounding, and the gap the tolerance plus
+  #    the floor: each residual off by FLOOR_ULPS ulps of its largest position.
+  scale = _max2(functools.reduce(jnp.maximum, [jnp.abs(x) for x in (cop, cmp0, cmpf, stance)]))
+  slack = 16 * u * (scale + _max2(jnp.maximum(jnp.abs(p_lo), jnp.abs(p_hi))))
+  fits = ((jnp.abs(d) <= m + slack) & (s >= problem.step_min - slack)
+          & (s <= problem.step_max + slack))
+  feasible = (first >= -slack) & fits[0] & fits[1]
+  ulp = FLOOR_ULPS * fin.eps / sigma
+  floor = (Q * (ulp * jnp.maximum(jnp.abs(cmpf), jnp.abs(cop)))**2
+           + R * (ulp * jnp.maximum(jnp.abs(cmp0), jnp.abs(cop)))**2
+           + C * (ulp * jnp.maximum(jnp.abs(cmp0), jnp.abs(cmpf)))**2)  # positions only, no a
+  converged = (feasible & jnp.isfinite(gap) & jnp.isfinite(cost) & (omega_t < 80)
+               & (gap <= TOLERANCE * jnp.maximum(cost - gap, 0.0) + floor[0] + floor[1]))
+  gap = gap * sigma * sigma
+  return jnp.where(jnp.isfinite(gap), jnp.maximum(gap, 0.0), fin.max), converged
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "boundary"))
+def solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") -> StepPlan:
+  """`solve_step` without the Python-side checks, for use inside jit, vmap and grad.
+
+  The entry point for traced callers (the controller): check the batch with
+  `check_problem` beforehand. Arguments as for `solve_step`.
+  """
+  dtype = jnp.result_type(problem.xi0)
+  fin = jnp.finfo(dtype)
+  corners_abs = polygon.fill_masked(problem.corners, problem.corner_mask)
+  omega_t, a, b = _growth(problem)
+  scaled, corners, length, origin, weight = _normalised(problem, corners_abs)
+  # Past a_cap the search would overflow; the capped problem's plan differs from the
+  # true one by O(1/a_cap) relative where ξ0 is out of reach, and inside reach float
+  # cannot resolve r_cmp,0 to 1/a anyway. The certificate below uses the true a.
+  a_cap = float(np.finfo(dtype).max) ** 0.3
+  m = _reduce(scaled, jnp.minimum(a, a_cap))
+  p, inner = _search(m, corners, iterations, boundary)
 
   cmp0 = p + inner.d
-  g = inner.grad
-  gap = functools.reduce(jnp.maximum, [(p[0] - q[0]) * g[0] + (p[1] - q[1]) * g[1]
-                                       for q in rows] + [0.0])
-  weights = m.Q + m.R + m.C
-  scale = (weights[0] + weights[1]) * jnp.maximum(*(hi - lo)) ** 2
-  return StepPlan(
-      cop=p + origin,
-      cmp0=cmp0 + origin,
-      cmpf=inner.e - cmp0 + origin,
-      footstep=inner.e + origin,
-      xi_f=m.a * (xi0 - cmp0) + cmp0 + origin,
-      cost=cost,
-      gap=gap,
-      converged=gap <= jnp.finfo(dtype).eps ** (2 / 3) * (cost + scale),
-      beta=polygon.cop_weights(p, corners),
-  )
+  plan = [origin + length * x for x in (p, cmp0, inner.e, inner.e - cmp0)]
+  # ξ0 in the polygon with the step 2(ξ0 − stance) allowed: the plan r_cop,0 = r_cmp,0 =
+  # r_cmp,f = ξ0 zeroes every residual of Eq. 12, so it is optimal, and exact in float.
+  xi0 = scaled.xi0
+  n = corners.shape[0]
+  inside = functools.reduce(jnp.logical_and, [
+      (corners[(i + 1) % n, 0] - corners[i, 0]) * (xi0[1] - corners[i, 1])
+      >= (corners[(i + 1) % n, 1] - corners[i, 1]) * (xi0[0] - corners[i, 0]) for i in range(n)])
+  step_ok = (2 * xi0 >= scaled.step_min) & (2 * xi0 <= scaled.step_max)
+  zero = inside & step_ok[0] & step_ok[1]
+  exact = [problem.xi0, problem.xi0, 2 * problem.xi0 - origin, problem.xi0]
+  cop, cmp0, footstep, cmpf = [jnp.where(zero, x, y) for x, y in zip(exact, plan)]
 
+  dx = problem.xi0 - cmp0
+  w_dcm = jnp.where(dx == 0, 0.0, a * dx)
+  r3 = w_dcm + cmp0 - cmpf
+  term = lambda w, r: jnp.where(w > 0, w * r**2, 0.0)   # a zero weight times 1e40 is no cost
+  cost = jnp.sum(term(problem.Q, cmpf - cop) + term(problem.R, cmp0 - cop) + term(problem.C, r3))
+  sg = jax.lax.stop_gradient
+  slope = jnp.where(zero, 0.0, inner.grad * length * weight)   # dJ/dr_cop,0 at the search's CoP
+  gap, converged = _certificate(sg(problem), sg(corners_abs), sg(omega_t), sg(a), sg(b),
+                                sg(cop), sg(cmp0), sg(cmpf), sg(slope))
+  finite = lambda x: jnp.clip(x, -fin.max, fin.max)
+  return StepPlan(
+      cop=cop, cmp0=cmp0, cmpf=cmpf, footstep=footstep, xi_f=finite(w_dcm + cmp0),
+      cost=jnp.where(jnp.isfinite(cost), cost, fin.max), gap=gap,
+      converged=converged & jnp.isfinite(cost),
+      beta=polygon.cop_weights((cop - origin) / length, corners))
+
+
+_solve = solve  # the controller's name for it until it calls `solve`
 
 BOUNDARIES = ("walk", "all")
 
@@ -390,7 +829,7 @@ def solve_step(problem: StepProblem, iterations: int = 10, boundary: str = "walk
   """Solves Eq. 11–14 for one problem (see the module docstring).
 
   Concrete inputs are checked first (`check_problem`); under `jit` or `vmap`
-  the caller checks the batch with `check_problem` beforehand.
+  the caller checks the batch with `check_problem` beforehand, or calls `solve`.
 
   Args:
     problem: a `StepProblem`, float32 or float64 (the plan has the same dtype).
@@ -407,7 +846,7 @@ def solve_step(problem: StepProblem, iterations: int = 10, boundary: str = "walk
   leaves = jax.tree.leaves(problem)
   if not any(isinstance(x, jax.core.Tracer) for x in leaves):
     problem = check_problem(problem)
-  return _solve(problem, iterations, boundary)
+  return solve(problem, iterations, boundary)
 
 
 _VECTORS = ("xi0", "stance", "cmp_offset_max", "step_min", "step_max", "Q", "R", "C")
