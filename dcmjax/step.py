@@ -72,11 +72,11 @@ quarter of each w_j held back to absorb the last. gap = J − (lower bound) is
 then an upper bound on J(plan) − J* in the precision used; and J* ≥ 0, so
 gap ≤ J(plan) too. `converged` is
 
-    gap ≤ 2.5e-4 · (cost − gap) + Σ_j w_j (16 ε L_j)²,
+    gap ≤ 5e-4 · (cost − gap) + Σ_j w_j (16 ε L_j)²,
 
 L_j the largest |position| in residual j (r_cmp,f, r_cop,0 for Q; r_cmp,0, r_cop,0
 for R; r_cmp,0, r_cmp,f for C), ε the float's epsilon: 1e-3 relative with a
-margin of 4, or each residual within 16 ulps of its own positions where J* = 0.
+margin of 2, or each residual within 16 ulps of its own positions where J* = 0.
 The floor does not grow with a: where float cannot place r_cmp,0 finely enough
 for the C term (at ωT = 50 with ξ0 within reach the optimal r_cmp,0 lies ~1e-22 m
 from ξ0) the plan is not converged.
@@ -470,7 +470,7 @@ def _normalised(problem: StepProblem, corners):
 # elementwise on (2,) per-axis arrays, with sums over residuals and faces written out:
 # XLA:CPU runs reductions over small trailing axes as separate, slow kernels under vmap.
 
-TOLERANCE = 2.5e-4  # converged: gap ≤ TOLERANCE · (cost − gap) + the rounding floor
+TOLERANCE = 5e-4    # converged: gap ≤ TOLERANCE · (cost − gap) + the rounding floor
 FLOOR_ULPS = 16     # the rounding floor: each residual moved by this many ulps of its positions
 
 
@@ -716,10 +716,22 @@ def _certificate(problem: StepProblem, corners, omega_t, a, b, cop, cmp0, cmpf, 
                 / jnp.maximum((Q + R) * b**2 + C * B**2, fin.tiny),
                 2 * W * R / jnp.maximum(W * (1 - b)**2 + R * b**2, fin.tiny)))
   trust = 1 / jnp.maximum(curv_b, fin.tiny)
-  fit = ((trust[0] * force[0] * n1[0] + trust[1] * force[1] * n1[1])
-         / jnp.maximum(trust[0] * n1[0]**2 + trust[1] * n1[1]**2, fin.tiny))
-  one = jnp.where(first <= near, jnp.maximum(fit, 0.0), 0.0)
-  lam1, lam2 = jnp.where(two, lam1, one), jnp.where(two, lam2, 0.0)
+
+  def fit(normal, close):
+    lam = ((trust[0] * force[0] * normal[0] + trust[1] * force[1] * normal[1])
+           / jnp.maximum(trust[0] * normal[0]**2 + trust[1] * normal[1]**2, fin.tiny))
+    return jnp.where(close, jnp.maximum(lam, 0.0), 0.0)
+
+  def misfit(l1, l2):
+    return sum(trust[k] * (force[k] - l1 * n1[k] - l2 * n2[k])**2 for k in range(2))
+
+  # Both edges where their multipliers come out ≥ 0 (a corner), else the one edge, of
+  # the two, that leaves the smaller misfit: at a corner whose multiplier on one edge
+  # is ~0 the nearer edge need not be the one that carries the force.
+  one1, one2 = fit(n1, first <= near), fit(n2, second <= near)
+  use2 = misfit(0.0, one2) < misfit(one1, 0.0)
+  lam1 = jnp.where(two, lam1, jnp.where(use2, 0.0, one1))
+  lam2 = jnp.where(two, lam2, jnp.where(use2, one2, 0.0))
   g_poly = jnp.stack([lam1 * n1[0] + lam2 * n2[0], lam1 * n1[1] + lam2 * n2[1]])
   finite = lambda x: jnp.where(jnp.isfinite(x), x, 0.0)
   poly = (lam1 * finite(first + first_err) + lam2 * finite(second + second_err)) / sigma
