@@ -127,8 +127,8 @@ def _plant_options(config: CaptureConfig) -> dict:
     if getattr(config, key) is None:
       continue
     if target not in known:
-      raise ValueError(f"{key}: the {config.model} plant takes none (its comes from its "
-                       f"model); leave it out or null")
+      raise ValueError(f"{key}: the {config.model} plant takes none (its {key} comes from "
+                       f"its model); leave it out or null")
   if config.omega is not None:
     omega = float(config.omega)
     if not (math.isfinite(omega) and omega > 0):
@@ -161,8 +161,8 @@ def resolve(config: CaptureConfig, max_batch: int | None = None):
     options["max_batch"] = max_batch
   plant = envs.make(config.model, **options)
   robot = plant.robot
-  with plant.scope():
-    feet = np.asarray(plant.reset(jax.random.key(0), quiet_stance(
+  with plant.scope():  # jitted: one small program, not MJX's forward op by op
+    feet = np.asarray(jax.jit(plant.reset)(jax.random.key(0), quiet_stance(
         push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet, float)
   foot = np.asarray(robot.foot, float)
   stance = (np.asarray(config.stance, float) if config.stance is not None else

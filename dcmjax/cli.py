@@ -7,12 +7,15 @@ from dcmjax import inputs
 
 
 def _enable_compilation_cache():
+  """JAX's persistent compilation cache in DCMJAX_JAX_CACHE (default ~/.cache/dcmjax/jax),
+  so that a rerun skips compiling; DCMJAX_JAX_CACHE set but empty turns it off."""
   import os
 
   import jax
-  jax.config.update("jax_compilation_cache_dir", os.environ.get(
-      "DCMJAX_JAX_CACHE", os.path.expanduser("~/.cache/dcmjax/jax")))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  folder = os.environ.get("DCMJAX_JAX_CACHE", os.path.expanduser("~/.cache/dcmjax/jax"))
+  if folder:
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def _plan_step(args):

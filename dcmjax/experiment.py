@@ -11,8 +11,9 @@ Both runs are the closed loop (`dcmjax.rollout`) with the step trigger off
 controller, standing.
 
 summary.json, per run:
-  recovered: bool, standing at the end (no fall, `dcmjax.loop.fall_reason`,
-    and the CoM back within 2 cm of where it started);
+  recovered: bool, standing at the end (no fall, and the CoM back within 2 cm
+    of where it started);
+  fell: bool, a fall (`dcmjax.loop.fall_reason`) within the horizon;
   steps: [] (standing: no steps);
   peak_dcm_error: max |ξ_r − ξ| over x-y, m;
   dob_peak_estimate: max |l̇_d| per axis, N;
@@ -55,8 +56,10 @@ def _summary(outcome, series, dt):
   xy = lambda k: series[k][:, :2]
   error = np.linalg.norm(xy("xi_ref") - xy("xi"), axis=-1)
   drift = np.linalg.norm(series["com"][-1, :2] - series["com"][0, :2])
+  fell = bool(np.isfinite(outcome.fall_time[0]))
   return {
-      "recovered": bool(not np.isfinite(outcome.fall_time[0]) and drift < 0.02),
+      "recovered": not fell and bool(drift < 0.02),
+      "fell": fell,
       "steps": [],
       "peak_dcm_error": float(error.max()),
       "dob_peak_estimate": np.abs(series["disturbance"]).max(axis=0).tolist(),

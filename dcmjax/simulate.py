@@ -118,8 +118,8 @@ def build(config: SimulateConfig):
   known = envs.default_config(config.model) if config.model in envs.NAMES else {}
   for key in options:
     if config.model in envs.NAMES and key not in known:
-      raise ValueError(f"{key}: the {config.model} plant takes none (its comes from its "
-                       f"model); leave it out or null")
+      raise ValueError(f"{key}: the {config.model} plant takes none (its {key} comes from "
+                       f"its model); leave it out or null")
   params = config_lib.to_params(config)
   plant = envs.make(config.model, **options)
   dt = float(plant.robot.dt)

@@ -18,9 +18,29 @@ jax.config.update("jax_enable_x64", True)
 if os.environ.get("DCMJAX_JAX_CACHE"):
   jax.config.update("jax_compilation_cache_dir", os.environ["DCMJAX_JAX_CACHE"])
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+else:
+  os.environ["DCMJAX_JAX_CACHE"] = ""  # the CLI's cache off too (`dcmjax.cli`)
 sys.path.insert(0, os.path.dirname(__file__))
 
 HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
+
+
+# The files that compile the most, first, so that the workers finish together.
+HEAVY = ("test_humanoid_step.py", "test_humanoid_control.py", "test_tune_humanoid.py",
+         "test_capture.py", "test_tune.py", "test_humanoid_env.py", "test_sharding.py",
+         "test_closed_loop.py", "test_simulate.py")
+
+
+def pytest_collection_modifyitems(items):
+  """With pytest-xdist (`-n`, `--dist loadgroup`): each test file runs on one worker, so its
+  module fixtures' compiled programs are made once; the files that read `humanoid_runs`
+  share one, so the session fixture runs once. The heaviest files start first."""
+  shared = {item.path for item in items if "humanoid_runs" in item.fixturenames}
+  for item in items:
+    group = "humanoid_runs" if item.path in shared else item.path.name
+    item.add_marker(pytest.mark.xdist_group(group))
+  rank = lambda item: HEAVY.index(item.path.name) if item.path.name in HEAVY else len(HEAVY)
+  items.sort(key=rank)
 
 
 @pytest.fixture(scope="session")

@@ -28,18 +28,21 @@ def pushes(magnitudes, directions, onset=0.1, duration=0.25):
 def test_double_support_polygon_is_the_hull_of_both_feet():
   rng = np.random.default_rng(0)
   foot = jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1))
+  # Jitted (one program each, not op by op); the hull's corner count varies, so its
+  # functions compile per count.
+  project, signed, edge = (jax.jit(f) for f in (polygon.project, polygon.signed_distance,
+                                                polygon.edge_distance))
+  sweep = jax.jit(types.support_polygon)
   for _ in range(20):
     feet = jnp.asarray(rng.uniform(-0.4, 0.4, (2, 2)))
-    support = types.support_polygon(foot, feet, jnp.array([True, True]))
+    support = sweep(foot, feet, jnp.array([True, True]))
     hull = jnp.asarray(capturability.convex_hull(np.concatenate([foot + feet[0], foot + feet[1]])))
     for point in rng.uniform(-0.7, 0.7, (20, 2)):
       point = jnp.asarray(point)
-      np.testing.assert_allclose(polygon.project(point, support), polygon.project(point, hull),
-                                 atol=1e-12)
-      np.testing.assert_allclose(polygon.signed_distance(point, support),
-                                 polygon.signed_distance(point, hull), atol=1e-12)
+      np.testing.assert_allclose(project(point, support), project(point, hull), atol=1e-12)
+      np.testing.assert_allclose(signed(point, support), signed(point, hull), atol=1e-12)
       # edge_distance: equal inside, a lower bound outside.
-      e, s = polygon.edge_distance(point, support), polygon.signed_distance(point, hull)
+      e, s = edge(point, support), signed(point, hull)
       assert (e <= 0) == (s <= 0)
       assert e <= s + 1e-12 if s > 0 else abs(e - s) < 1e-12
   single = types.support_polygon(foot, feet, jnp.array([False, True]))

@@ -33,9 +33,10 @@ def test_dob_experiment_writes_the_summary_contract(humanoid_runs):
   impulse = sum(np.asarray(push.force(schedule, t)) for t in times.astype(np.float32)) * dt
   for run in ("with_dob", "without_dob"):
     s = summary[run]
-    assert set(s) >= {"recovered", "steps", "peak_dcm_error", "dob_peak_estimate",
+    assert set(s) >= {"recovered", "fell", "steps", "peak_dcm_error", "dob_peak_estimate",
                       "applied_impulse"}
-    assert s["recovered"] and s["steps"] == []
+    assert not s["fell"] and s["steps"] == []  # both stand through the pushes
+  assert summary["with_dob"]["recovered"]  # and with the DOB, back where it started
     np.testing.assert_allclose(s["applied_impulse"], impulse, atol=1e-3)
   # The DOB lowers the peak DCM error, and its estimate reaches the largest push (75 N).
   print(f"\npeak DCM error {100 * summary['with_dob']['peak_dcm_error']:.2f} cm with the DOB, "

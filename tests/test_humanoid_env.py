@@ -79,7 +79,7 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
     state = env.reset(jax.random.key(0), quiet_stance(schedule))
     lifted = state.data.replace(qpos=state.data.qpos.at[2].add(1.0))
     from mujoco import mjx
-    state = state._replace(data=mjx.forward(env.mjx_model, lifted))
+    state = state._replace(data=jax.jit(mjx.forward)(env.mjx_model, lifted))  # one program
     state = state._replace(momentum=env.mass * humanoid.com_state(
         env.mjx_model, state.data)[1])
     step = jax.jit(env.step)

@@ -1,5 +1,6 @@
 """`HumanoidEnv(differentiable=True)`: one constraint-solver iteration per physics step, so
-that reverse mode runs through MJX (the gradients themselves: tests/test_tune_humanoid.py)."""
+that reverse mode can run through MJX (the gradients: tests/test_tune_humanoid.py, forward
+mode, and tests/test_tune.py, reverse mode on the reduced-order model)."""
 
 from envs import humanoid
 from envs.humanoid import model as humanoid_model

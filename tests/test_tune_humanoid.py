@@ -10,8 +10,10 @@ true closed loop; bad input fails clearly.
 
 Compiled programs are shared: every humanoid problem here has B = 2 pushes
 over `HORIZON`, so the loss (`tune.simulate`), its derivatives
-(`tune.loss_and_grad`), its reverse-mode gradient and the check (`rollout.rollout`
-on the model's own solver) compile once each.
+(`tune.loss_and_grad`) and the check (`rollout.rollout` on the model's own solver)
+compile once each. Reverse mode is checked against forward mode and central differences
+on the reduced-order model (tests/test_tune.py): on the humanoid its program takes
+minutes to compile.
 """
 
 import json
@@ -110,18 +112,6 @@ def test_a_baseline_runs_on_the_humanoid(standing):
   best, hist = tune.baseline("random", problem, space, 1)
   assert hist.rollouts.tolist() == [problem.size]
   np.testing.assert_allclose(hist.loss[0], float(loss(params0)), rtol=1e-6)
-
-
-def test_reverse_mode_agrees_with_forward_mode(standing, at_paper):
-  """`jax.grad` of the loss (reverse mode, through MJX's one-iteration contact solver and
-  the closed loop's checkpointed scan) against the forward-mode gradient."""
-  _, params0, problem, space = standing
-  with jax.enable_x64(False):
-    reverse = jax.grad(lambda g: tune.objective(problem, g))(params0)
-  reverse = np.asarray(ravel_pytree(reverse)[0], float)[space.free]
-  forward = at_paper[1][space.free]
-  assert np.all(np.isfinite(reverse))
-  np.testing.assert_allclose(reverse, forward, rtol=2e-3, atol=1e-4 * np.abs(forward).max())
 
 
 def test_no_nan_where_a_rollout_falls(standing):
