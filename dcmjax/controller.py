@@ -189,7 +189,7 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
   """
-  plans = jax.vmap(step._solve)(problems(robot, params, state, obs))
+  plans = jax.vmap(step.solve)(problems(robot, params, state, obs))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
       (state.forced < 0) | (jnp.arange(2) == state.forced))
   # Ties (within 1e-4 of the cost: a push straight ahead) go to the right foot as
@@ -242,7 +242,7 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
   elapsed = obs.t - state.start
   left = params.timing.swing - elapsed
   problem = jax.tree.map(lambda x: x[state.stance], problems(robot, params, state, obs))
-  plan = step._solve(problem._replace(swing_time=left))
+  plan = step.solve(problem._replace(swing_time=left))
   omega, _ = observed_omega(obs)
   xi = dcm.dcm(obs.com, obs.com_vel, omega)
   traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[state.stance],

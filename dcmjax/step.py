@@ -832,7 +832,6 @@ def solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") ->
       beta=polygon.cop_weights((cop - origin) / length, corners))
 
 
-_solve = solve  # the controller's name for it until it calls `solve`
 
 BOUNDARIES = ("walk", "all")
 
