@@ -36,8 +36,8 @@ def test_dob_experiment_writes_the_summary_contract(humanoid_runs):
     assert set(s) >= {"recovered", "fell", "steps", "peak_dcm_error", "dob_peak_estimate",
                       "applied_impulse"}
     assert not s["fell"] and s["steps"] == []  # both stand through the pushes
-  assert summary["with_dob"]["recovered"]  # and with the DOB, back where it started
     np.testing.assert_allclose(s["applied_impulse"], impulse, atol=1e-3)
+  assert summary["with_dob"]["recovered"]  # and with the DOB, back where it started
   # The DOB lowers the peak DCM error, and its estimate reaches the largest push (75 N).
   print(f"\npeak DCM error {100 * summary['with_dob']['peak_dcm_error']:.2f} cm with the DOB, "
         f"{100 * summary['without_dob']['peak_dcm_error']:.2f} cm without")
