@@ -1,6 +1,6 @@
 """Benchmark of the reactive-step QP (issue 2): dcmjax against quadprog and qpax.
 
-Times `jax.jit(jax.vmap(dcmjax.step._solve))` over batches of random problems
+Times `jax.jit(jax.vmap(dcmjax.step.solve))` over batches of random problems
 (tests/reference.py) in float32 and float64, one unvmapped jitted solve, quadprog
 called once per problem (with and without building its matrices) and, when it
 imports, qpax vmapped over the same problems in quadprog's variables. Every
@@ -158,7 +158,7 @@ def main():
                       default=[1, 100, 10_000, 100_000])
   parser.add_argument("--ref", type=int, default=2000, help="problems in the reference set")
   parser.add_argument("--iterations", type=int, default=None,
-                      help="static iterations of _solve (default: _solve's)")
+                      help="static iterations of step.solve (default: its own)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--quick", action="store_true", help="batches 1 and 100 only")
   parser.add_argument("--no-qpax", action="store_true")
@@ -199,8 +199,8 @@ def main():
   log(f"  build {build_s * 1e6:.1f} µs, solve {solve_s * 1e6:.1f} µs, "
       f"both {both_s * 1e6:.1f} µs per QP")
 
-  solve = step._solve if args.iterations is None else functools.partial(
-      step._solve, iterations=args.iterations)
+  solve = step.solve if args.iterations is None else functools.partial(
+      step.solve, iterations=args.iterations)
   batched = jax.jit(jax.vmap(solve))
   single = jax.jit(solve)
   single_all = jax.jit(functools.partial(solve, boundary="all"))
