@@ -73,27 +73,27 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
 
   To first order in the step: v_com = J_com(q) q̇ is evaluated at two
   configurations, and the push on the pelvis (not at the CoM) turns the body.
+  The reset, the lift and three steps are one jitted program (MJX op by op
+  takes about a minute to dispatch a reset on this CPU).
   """
+  from mujoco import mjx
   schedule = push.push(50.0, 1.0, onset=0.0, duration=1.0)
+
+  @jax.jit
+  def fall(key):
+    state = env.reset(key, quiet_stance(schedule))
+    lifted = mjx.forward(env.mjx_model, state.data.replace(qpos=state.data.qpos.at[2].add(1.0)))
+    state = state._replace(data=lifted,
+                           momentum=env.mass * humanoid.com_state(env.mjx_model, lifted)[1])
+    state = jax.lax.fori_loop(0, 3, lambda _, s: env.step(s, jnp.zeros(12)), state)
+    return state, env.reset(key, quiet_stance(push.push(0.0, 0.0))).obs
+
   with jax.enable_x64(False):
-    state = env.reset(jax.random.key(0), quiet_stance(schedule))
-    lifted = state.data.replace(qpos=state.data.qpos.at[2].add(1.0))
-    from mujoco import mjx
-    state = state._replace(data=jax.jit(mjx.forward)(env.mjx_model, lifted))  # one program
-    state = state._replace(momentum=env.mass * humanoid.com_state(
-        env.mjx_model, state.data)[1])
-    step = jax.jit(env.step)
-    for _ in range(3):
-      state = step(state, jnp.zeros(12))
+    state, obs = fall(jax.random.key(0))
   expected = np.array([50 * np.cos(1.0), 50 * np.sin(1.0), -env.mass * 9.81])
   np.testing.assert_allclose(np.asarray(state.obs.ldot), expected, rtol=0.02, atol=0.05)
   assert not np.any(np.asarray(state.obs.contact))
-
-
-def test_reset_observation_matches_the_model(env):
-  with jax.enable_x64(False):
-    state = env.reset(jax.random.key(0), quiet_stance(push.push(0.0, 0.0)))
-  obs = state.obs
+  # The observation at the stand keyframe, from the same program.
   np.testing.assert_allclose(np.asarray(obs.feet), [[0.0, -0.076], [0.0, 0.076]], atol=2e-3)
   np.testing.assert_allclose(float(obs.com[2]), 0.94, atol=0.02)
   assert np.all(np.asarray(obs.contact))
