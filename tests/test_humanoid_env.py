@@ -85,7 +85,7 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
     lifted = mjx.forward(env.mjx_model, state.data.replace(qpos=state.data.qpos.at[2].add(1.0)))
     state = state._replace(data=lifted,
                            momentum=env.mass * humanoid.com_state(env.mjx_model, lifted)[1])
-    state = jax.lax.fori_loop(0, 3, lambda _, s: env.step(s, jnp.zeros(12)), state)
+    state = jax.lax.fori_loop(0, 3, lambda _, s: env.step(s, jnp.zeros(len(env.idx.actuators))), state)
     return state, env.reset(key, quiet_stance(push.push(0.0, 0.0))).obs
 
   with jax.enable_x64(False):
@@ -115,7 +115,8 @@ def test_another_humanoid_runs_through_its_spec(env):
       pelvis_body="base", foot_sites=tuple(map(ren, hm.THOR_LITE_SPEC.foot_sites)),
       corner_sites=tuple(tuple(map(ren, c)) for c in hm.THOR_LITE_SPEC.corner_sites),
       leg_joints=tuple(map(ren, hm.THOR_LITE_SPEC.leg_joints)),
-      actuators=tuple(map(ren, hm.THOR_LITE_SPEC.actuators)))
+      actuators=tuple(map(ren, hm.THOR_LITE_SPEC.actuators)),
+      upper_joints=hm.THOR_LITE_SPEC.upper_joints, torso_body="torso")
   with pytest.raises(ValueError, match="'pelvis' missing"):
     humanoid.HumanoidEnv(other)  # the bundled spec's names are not there
   mirrored = humanoid.HumanoidEnv(other, spec)

@@ -21,7 +21,7 @@ def xml():
 
 
 def test_loads_in_c_and_converts_to_mjx(model):
-  assert (model.nq, model.nv, model.nu) == (19, 18, 12)
+  assert (model.nq, model.nv, model.nu) == (22, 21, 15)
   assert model.opt.timestep <= 0.005
   mx = mjx.put_model(model)
   assert mx.nv == model.nv and mx.nu == model.nu

@@ -71,24 +71,27 @@ class Indices(NamedTuple):
   pelvis: int
   foot_sites: np.ndarray    # (2,) right, left
   corner_sites: np.ndarray  # (2, 4) right, left
-  qadr: np.ndarray          # (12,) leg joints' qpos addresses, spec order
-  dadr: np.ndarray          # (12,) their dof addresses
-  actuators: np.ndarray     # (12,)
+  qadr: np.ndarray          # (J,) the actuated joints' qpos addresses, spec order
+  dadr: np.ndarray          # (J,) their dof addresses
+  actuators: np.ndarray     # (J,)
   key: int                  # the stand keyframe
+  torso: int                # the upper body on the waist (−1: none)
 
 
 def indices(model: mujoco.MjModel, spec=humanoid_model.THOR_LITE_SPEC) -> Indices:
   humanoid_model.check_spec(model, spec)
   site = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, n)
   left, right = 0, 1  # the spec's order
-  qadr, dadr, act = humanoid_model.leg_indices(model, spec)
+  qadr, dadr, act = humanoid_model.joint_indices(model, spec)
+  body = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
   return Indices(
-      pelvis=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, spec.pelvis_body),
+      pelvis=body(spec.pelvis_body),
       foot_sites=np.array([site(spec.foot_sites[right]), site(spec.foot_sites[left])]),
       corner_sites=np.array([[site(n) for n in spec.corner_sites[right]],
                              [site(n) for n in spec.corner_sites[left]]]),
       qadr=qadr, dadr=dadr, actuators=act,
-      key=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, spec.stand_key))
+      key=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, spec.stand_key),
+      torso=-1 if spec.torso_body is None else body(spec.torso_body))
 
 
 def com_state(m: mjx.Model, d: mjx.Data):
@@ -108,6 +111,7 @@ def _contact(d: mjx.Data, corner_sites):
 
 
 IMPLS = ("jax", "warp")
+COP_MARGIN = 0.015  # m: the CoP's least distance from a sole's edge
 
 
 class HumanoidEnv:
@@ -122,7 +126,7 @@ class HumanoidEnv:
 
   def __init__(self, model: mujoco.MjModel | None = None, spec=humanoid_model.THOR_LITE_SPEC,
                substeps: int = 2, differentiable: bool = False, impl: str = "jax",
-               worlds: int | None = None):
+               worlds: int | None = None, cop_margin: float = COP_MARGIN):
     if impl not in IMPLS:
       raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
     if impl == "warp" and differentiable:
@@ -136,7 +140,7 @@ class HumanoidEnv:
     # Equal envs share compiled programs (an env is static in jit): the bundled
     # model by name, a model passed in by identity.
     self._key = ("thor_lite" if model is None else id(model), spec, substeps, differentiable,
-                 impl, worlds)
+                 impl, worlds, float(cop_margin))
     self.model = humanoid_model.load_model() if model is None else model
     self.differentiable = differentiable
     if differentiable:
@@ -160,9 +164,24 @@ class HumanoidEnv:
     mujoco.mj_forward(self.model, stand)
     self.stand_qpos = np.array(stand.qpos)
     self.stand_com_height = float(stand.subtree_com[0, 2])
-    # (4, 2) the right sole's corners about its sole centre, m: the controller's foot.
-    self.foot = np.round(stand.site_xpos[self.idx.corner_sites[0], :2]
-                         - stand.site_xpos[self.idx.foot_sites[0], :2], 6)
+    # (2, 4, 3) each sole's corners in its foot site's frame, moved `cop_margin` inwards
+    # along both sole axes: where the whole-body controller places contact forces, so the
+    # CoP keeps that margin from the sole's edge (at the edge a foot tips).
+    if not (np.isfinite(cop_margin) and cop_margin >= 0):
+      raise ValueError(f"cop_margin: must be a finite number ≥ 0 m, got {cop_margin!r}")
+    sole = []
+    for k in range(2):
+      R = stand.site_xmat[self.idx.foot_sites[k]].reshape(3, 3)
+      local = (stand.site_xpos[self.idx.corner_sites[k]] - stand.site_xpos[self.idx.foot_sites[k]]) @ R
+      half = np.abs(local[:, :2]).min(axis=0)
+      if np.any(cop_margin >= half):
+        raise ValueError(f"cop_margin: {cop_margin} m leaves no sole (half sizes {half} m)")
+      local[:, :2] -= cop_margin * np.sign(local[:, :2])
+      sole.append(local)
+    self.cop_margin = float(cop_margin)
+    self.sole = np.round(np.array(sole), 6)
+    # (4, 2) that region of the right sole about its centre, m: the controller's foot.
+    self.foot = self.sole[0, :, :2]
 
   def __eq__(self, other):
     return isinstance(other, HumanoidEnv) and self._key == other._key
@@ -202,7 +221,7 @@ class HumanoidEnv:
                         jnp.zeros(3, dtype), self.mass * obs.com_vel)
 
   def step(self, state: PhysicsState, torques) -> PhysicsState:
-    """Holds the (12,) leg torques (N·m, spec order, clipped to the actuator limits)."""
+    """Holds the (J,) joint torques (N·m, spec order, clipped to the actuator limits)."""
     m, idx = self.mjx_model, self.idx
     force = push_lib.force(state.push, state.obs.t)
     xfrc = jnp.zeros_like(state.data.xfrc_applied).at[idx.pelvis, :3].set(force)

@@ -33,8 +33,8 @@ def jac(m: mjx.Model, d: mjx.Data, point, body):
 
 
 def jac_dot(m: mjx.Model, d: mjx.Data, point, body):
-  """(nv, 3) the time derivative of the point's translational Jacobian."""
-  return _support.jac_dot(m, d, point, body)[0]
+  """(jacp_dot, jacr_dot), each (nv, 3): the time derivatives of the point's Jacobians."""
+  return _support.jac_dot(m, d, point, body)
 
 
 def full_m(m: mjx.Model, d: mjx.Data):

@@ -2,8 +2,8 @@
 
 The bundled model, `thor_lite.xml` (59 kg, sized after THOR; see
 `envs/humanoid/assets/README.md`), is one choice: any humanoid MJCF can stand in if a
-`HumanoidSpec` names its pelvis body, foot sites, foot corner sites, leg joints
-and actuators, and it has a `stand` keyframe. `check_spec` says what is missing.
+`HumanoidSpec` names its pelvis body, foot sites, foot corner sites, leg joints,
+upper-body joints and torso (optional), actuators, and it has a `stand` keyframe. `check_spec` says what is missing.
 """
 
 import dataclasses
@@ -16,6 +16,7 @@ MODEL_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", 
 
 _SIDES = ("left", "right")
 _LEG_JOINTS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
+_WAIST = ("waist_yaw", "waist_pitch", "waist_roll")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +25,9 @@ class HumanoidSpec:
 
   Foot sites are at the sole centres; corner sites are at the sole corners,
   four per foot, counter-clockwise from above. Joints and actuators are in
-  one fixed order (left leg, then right leg), actuator i driving joint i.
+  one fixed order (left leg, right leg, then the upper body's), actuator i
+  driving joint i. The upper body (`torso_body` on `upper_joints`, a waist) is
+  what makes a centroidal moment; a model without one has a zero CMP box.
   """
   pelvis_body: str
   foot_sites: tuple[str, ...]                    # (left, right)
@@ -32,6 +35,13 @@ class HumanoidSpec:
   leg_joints: tuple[str, ...]
   actuators: tuple[str, ...]
   stand_key: str = "stand"
+  upper_joints: tuple[str, ...] = ()
+  torso_body: str | None = None
+
+  @property
+  def joints(self) -> tuple[str, ...]:
+    """Every actuated joint: the legs', then the upper body's."""
+    return self.leg_joints + self.upper_joints
 
 
 THOR_LITE_SPEC = HumanoidSpec(
@@ -39,7 +49,9 @@ THOR_LITE_SPEC = HumanoidSpec(
     foot_sites=tuple(f"{s}_foot" for s in _SIDES),
     corner_sites=tuple(tuple(f"{s}_foot_corner_{i}" for i in range(4)) for s in _SIDES),
     leg_joints=tuple(f"{s}_{j}" for s in _SIDES for j in _LEG_JOINTS),
-    actuators=tuple(f"{s}_{j}" for s in _SIDES for j in _LEG_JOINTS),
+    actuators=tuple(f"{s}_{j}" for s in _SIDES for j in _LEG_JOINTS) + _WAIST,
+    upper_joints=_WAIST,
+    torso_body="torso",
 )
 
 
@@ -69,6 +81,10 @@ def _id(model, objtype, name):
 def check_spec(model: mujoco.MjModel, spec: HumanoidSpec = THOR_LITE_SPEC) -> None:
   """ValueError naming every name of `spec` the model lacks or gets wrong."""
   problems = []
+  if spec.torso_body is not None and _id(model, mujoco.mjtObj.mjOBJ_BODY, spec.torso_body) < 0:
+    problems.append(f"body {spec.torso_body!r} missing")
+  if bool(spec.upper_joints) != (spec.torso_body is not None):
+    problems.append("upper_joints and torso_body: give both or neither")
   if _id(model, mujoco.mjtObj.mjOBJ_BODY, spec.pelvis_body) < 0:
     problems.append(f"body {spec.pelvis_body!r} missing")
   else:
@@ -85,15 +101,15 @@ def check_spec(model: mujoco.MjModel, spec: HumanoidSpec = THOR_LITE_SPEC) -> No
   for corners in spec.corner_sites:
     if len(corners) < 3:
       problems.append(f"foot corners {corners}: need at least 3")
-  for name in spec.leg_joints:
+  for name in spec.joints:
     j = _id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
     if j < 0:
       problems.append(f"joint {name!r} missing")
     elif int(model.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
       problems.append(f"joint {name!r} is not a hinge or slide")
-  if len(spec.actuators) != len(spec.leg_joints):
-    problems.append(f"{len(spec.actuators)} actuators for {len(spec.leg_joints)} leg joints")
-  for name, joint in zip(spec.actuators, spec.leg_joints):
+  if len(spec.actuators) != len(spec.joints):
+    problems.append(f"{len(spec.actuators)} actuators for {len(spec.joints)} joints")
+  for name, joint in zip(spec.actuators, spec.joints):
     a = _id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
     if a < 0:
       problems.append(f"actuator {name!r} missing")
@@ -130,9 +146,9 @@ def com_height(model: mujoco.MjModel, data: mujoco.MjData) -> float:
   return float(data.subtree_com[0, 2])
 
 
-def leg_indices(model: mujoco.MjModel, spec: HumanoidSpec = THOR_LITE_SPEC):
-  """(qpos addresses, dof addresses, actuator ids) of the leg joints, spec order."""
-  joints = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in spec.leg_joints]
+def joint_indices(model: mujoco.MjModel, spec: HumanoidSpec = THOR_LITE_SPEC):
+  """(qpos addresses, dof addresses, actuator ids) of the actuated joints, spec order."""
+  joints = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in spec.joints]
   qadr = np.array([model.jnt_qposadr[j] for j in joints])
   dadr = np.array([model.jnt_dofadr[j] for j in joints])
   act = np.array([_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in spec.actuators])

@@ -25,7 +25,7 @@ from dcmjax.types import Command, Robot, Scenario, support_polygon
 from envs.base import Info, Metrics, State
 from envs.humanoid import model as humanoid_model
 from envs.humanoid import wholebody
-from envs.humanoid.env import IMPLS, HumanoidEnv, PhysicsState
+from envs.humanoid.env import COP_MARGIN, IMPLS, HumanoidEnv, PhysicsState
 
 
 class HumanoidData(NamedTuple):
@@ -64,7 +64,7 @@ class HumanoidPlant:
     """The keys it was made with (`make`)."""
     env = self.env
     return dict(impl=env.impl, max_batch=env.worlds, differentiable=env.differentiable,
-                substeps=env.substeps)
+                substeps=env.substeps, cop_margin=env.cop_margin)
 
   @property
   def render_model(self) -> mujoco.MjModel:
@@ -108,9 +108,15 @@ class HumanoidPlant:
     swing = jax.vmap(wholebody.swing_reference, (0, None, 0, 0))(
         lift, command.footstep, obs.t - lift_time,
         jnp.maximum(command.touchdown - lift_time, env.dt))
-    tau, realised, cop = wholebody.torques(
-        env.mjx_model, data.physics.data, env.idx, rate, env.mass,
-        jnp.asarray(env.stand_qpos, obs.com.dtype), command.contact, self.gains, swing)
+    # A foot commanded down that has not touched yet comes straight down where it is; a
+    # foot bears load only once it touches.
+    landing = (jnp.concatenate([obs.feet, jnp.zeros((2, 1), obs.feet.dtype)], 1),
+               jnp.zeros((2, 3), obs.feet.dtype), jnp.zeros((2, 3), obs.feet.dtype))
+    swing = jax.tree.map(lambda a, b: jnp.where(command.contact[:, None], a, b), landing, swing)
+    tau, realised, cop, _ = wholebody.torques(
+        env.mjx_model, data.physics.data, env.idx, env.sole, rate, env.mass,
+        jnp.asarray(env.stand_qpos, obs.com.dtype), command.contact & obs.contact, self.gains,
+        swing)
     physics = env.step(data.physics, tau)
     cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
     return self._state(physics, Metrics(cop, cmp, physics.force, realised), lift, lift_time,
@@ -132,18 +138,22 @@ def default_impl() -> str:
 def default_config() -> dict:
   """The bundled thor_lite, the model's own constraint solver, 2 physics steps a control
   step, MJX-JAX on a CPU (`default_impl`)."""
-  return dict(impl=None, max_batch=None, differentiable=False, substeps=2, model=None,
+  return dict(impl=None, max_batch=None, differentiable=False, substeps=2,
+              cop_margin=COP_MARGIN, model=None,
               spec=humanoid_model.THOR_LITE_SPEC, gains=None)
 
 
-def make(impl, max_batch, differentiable, substeps, model, spec, gains) -> HumanoidPlant:
+def make(impl, max_batch, differentiable, substeps, cop_margin, model, spec,
+         gains) -> HumanoidPlant:
   """A `HumanoidPlant` on `HumanoidEnv` (float32, built with x64 off); ValueError names a
   bad key.
 
   impl: "jax" (MJX-JAX), "warp" (MJX-Warp, needs warp-lang) or None (`default_impl`);
   max_batch: MJX-Warp's most robots stepped together, which size its contact buffer
   (default 1024); differentiable: one constraint-solver iteration per physics step, so
-  that reverse mode runs through it; model: a `mujoco.MjModel` or an MJCF path (None:
+  that reverse mode runs through it; cop_margin: the CoP's least distance from a sole's
+  edge, m (the controller's foot is the sole shrunk by it); model: a `mujoco.MjModel` or
+  an MJCF path (None:
   thor_lite), named by `spec`.
   """
   impl = default_impl() if impl is None else impl
@@ -153,5 +163,6 @@ def make(impl, max_batch, differentiable, substeps, model, spec, gains) -> Human
     model = humanoid_model.load_model(model)
   with jax.enable_x64(False):
     env = HumanoidEnv(model, spec, substeps=substeps, differentiable=bool(differentiable),
+                      cop_margin=cop_margin,
                       impl=impl, worlds=max_batch if impl == "warp" else None)
     return HumanoidPlant(env, gains)

@@ -2,21 +2,29 @@
 
 Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
 
-1. The wrench the ground must apply about the CoM: force Σf = l̇_r − m g
-   (l̇_r gravity-included, as `dcm.momentum_rate`), and a moment that
-   regulates the pelvis's orientation (PD on its tilt and yaw, damping its
-   angular velocity).
-2. Contact forces at the foot corners in contact, each a non-negative mix of
-   the four edges of its friction pyramid: min ‖A λ − w‖² + ε‖λ‖², λ ≥ 0, by
-   FISTA with a static iteration count (so it jits, vmaps and differentiates).
-   The moment rows are weighed down (`moment_lever`), so the force, which
-   moves the DCM, comes first.
-3. Inverse dynamics (`torques`): accelerations consistent with the floating
-   base's dynamics under those forces, with the feet in contact held and a
-   swing foot on its path (`swing_reference`), then τ.
+1. The wrench the ground must apply about the CoM: the force Σf = l̇_r − m g
+   (l̇_r gravity-included, as `dcm.momentum_rate`), whose line through the CoM
+   meets the ground at the commanded CMP, and the centroidal moment of the
+   attitude law: τ = K_a e − K_L L, which turns the upper body back upright (e
+   its rotation vector to upright, L the centroidal angular momentum).
+2. Contact forces at the foot corners in contact, from the exact contact-wrench
+   QP (`envs.humanoid.contact`): every foot's CoP in its sole, friction and yaw
+   torque within the corners' friction pyramids, normal forces ≥ 0. The force
+   comes first (the moment rows are weighed down by `moment_lever`), so where the
+   CMP lies outside the feet the CoP goes to the sole's edge and the rest of the
+   moment turns the upper body: the CMP − CoP offset is angular momentum.
+3. Inverse dynamics (`torques`): the accelerations q̈ that satisfy, exactly,
+   - the floating base's rows of M q̈ + h = Sᵀτ + J_cᵀ f (so that the contact
+     forces are the ones the dynamics produce, whatever τ is),
+   - each foot in contact held still (its sole frame's 6-D acceleration
+     −J̇q̇), and each foot in the air on its path (`swing_reference`), level;
+   and, of those, best meet the pelvis's orientation PD (an acceleration) and
+   a weak joint PD towards the stand pose. Then τ = M q̈ + h − J_cᵀ f on the
+   actuated joints. The waist is left to take the moment the feet make, as
+   the pelvis is held.
 
 `envs.humanoid.plant.HumanoidPlant` puts this under the closed loop. Pure JAX
-on `mjx.Data`; units N, N·m, m, rad.
+on `mjx.Data`; units N, N·m, m, rad, s.
 """
 
 from typing import NamedTuple
@@ -26,158 +34,145 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from dcmjax import dcm
-from envs.humanoid import mjx_adapter
+from envs.humanoid import contact, mjx_adapter
 
 
 class WholeBodyGains(NamedTuple):
   """Pytree of gains; defaults from `default_gains`."""
-  orientation_kp: jax.Array  # (3,) N·m/rad on the pelvis's roll, pitch, yaw
-  orientation_kd: jax.Array  # (3,) N·m·s/rad
+  orientation_kp: jax.Array  # (3,) 1/s², the pelvis's roll, pitch, yaw PD (an acceleration)
+  orientation_kd: jax.Array  # (3,) 1/s
+  attitude_kp: jax.Array     # (3,) N·m/rad: the centroidal moment turning the upper body upright
+  momentum_kd: jax.Array     # (3,) 1/s: ... and damping the centroidal angular momentum
   posture_kp: jax.Array      # () 1/s², joint PD towards the stand pose (an acceleration)
   posture_kd: jax.Array      # () 1/s
-  posture_weight: jax.Array  # () weight of that task beside the dynamics and contacts
-  friction: jax.Array        # () μ used for the pyramid (below the model's 1.0)
-  regularisation: jax.Array  # () ε on the pyramid weights
-  moment_lever: jax.Array    # () m: the moment rows are divided by this; longer weighs the
-                             #   moment less against the force
+  posture_weight: jax.Array  # () weight of that task beside the pelvis's orientation
+  friction: jax.Array        # () μ of the contact QP's pyramids (below the model's 1.0)
+  regularisation: jax.Array  # () ε of the contact QP, relative to its columns' scale
+  moment_lever: jax.Array    # () m: the contact QP's moment rows are divided by this;
+                             #   longer weighs the moment less against the force
 
 
 def default_gains(dtype=jnp.float32) -> WholeBodyGains:
   f = lambda x: jnp.asarray(x, dtype)
-  return WholeBodyGains(f([400.0, 400.0, 100.0]), f([40.0, 40.0, 10.0]), f(60.0), f(4.0),
-                        f(1e-4), f(0.7), f(1e-4), f(3.0))
+  return WholeBodyGains(f([200.0, 200.0, 100.0]), f([30.0, 30.0, 20.0]),
+                        f([60.0, 60.0, 30.0]), f([6.0, 6.0, 6.0]), f(60.0), f(4.0),
+                        f(1e-3), f(0.7), f(1e-4), f(3.0))
 
 
-def _pyramid(mu):
-  """(4, 3) unit edge directions of the friction pyramid about +z."""
-  edges = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]) * mu
-  d = jnp.concatenate([edges, jnp.ones((4, 1))], axis=1)
-  return d / jnp.linalg.norm(d, axis=1, keepdims=True)
-
-
-def distribute(force, moment, corners, com, active, gains: WholeBodyGains, iterations=100):
-  """Contact forces (C, 3) at `corners` (C, 3) whose wrench about `com` best matches.
-
-  Args:
-    force, moment: (3,) the desired total force (N) and moment about com (N·m).
-    corners: (C, 3) contact points, m; active: (C,) bool, in contact.
-  """
-  d = _pyramid(gains.friction)                                   # (4, 3)
-  arm = corners - com                                            # (C, 3)
-  columns_f = jnp.broadcast_to(d, arm.shape[:1] + d.shape)       # (C, 4, 3)
-  columns_m = jnp.cross(arm[:, None, :], columns_f)              # (C, 4, 3)
-  # The moment rows over a lever arm: at 3 m (default) the momentum rate, which
-  # moves the DCM, comes first; orientation gets what the feet leave (at a
-  # foot's edge a moment would take CoP authority from the DCM law).
-  lever = gains.moment_lever
-  A = jnp.concatenate([columns_f, columns_m / lever], axis=-1)   # (C, 4, 6)
-  A = jnp.where(active[:, None, None], A, 0.0).reshape(-1, 6).T  # (6, 4C)
-  w = jnp.concatenate([force, moment / lever])
-  H = A.T @ A
-  H = H + gains.regularisation * jnp.mean(jnp.diag(H)) * jnp.eye(A.shape[1])
-  g = A.T @ w
-  step = 1.0 / (jnp.max(jnp.sum(jnp.abs(H), axis=1)) + 1e-9)    # Gershgorin: ≤ 1 / λ_max
-  lam = jnp.zeros(A.shape[1], force.dtype)
-
-  def body(_, carry):  # FISTA on the non-negative weights
-    lam, y, t = carry
-    new = jnp.maximum(y - step * (H @ y - g), 0.0)
-    t_next = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * t * t))
-    return new, new + (t - 1.0) / t_next * (new - lam), t_next
-
-  lam, _, _ = jax.lax.fori_loop(0, iterations, body, (lam, lam, jnp.ones((), force.dtype)))
-  return (lam.reshape(-1, 4)[:, :, None] * d).sum(axis=1)        # (C, 3)
-
-
-def _tilt_error(quat):
-  """Rotation vector (3,) taking the pelvis frame to upright, yaw included (small angles)."""
+def rotation_error(quat):
+  """Rotation vector (3,) taking the body frame to upright with zero yaw (small angles), rad."""
   w, v = quat[0], quat[1:]
   return -2.0 * jnp.sign(w + 1e-12) * v
 
 
-def torques(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, stand_qpos, active,
+def centroidal_momentum(m: mjx.Model, d: mjx.Data):
+  """Angular momentum (3,) kg·m²/s about the whole-body CoM: Σ_bodies of MuJoCo's
+  com-based inertia times com-based velocity (`cinert`, `cvel`, both about the
+  tree's CoM), the angular rows."""
+  i, v = d.cinert, d.cvel                          # (nbody, 10), (nbody, 6)
+  w, lin = v[:, :3], v[:, 3:]
+  inertia = jnp.stack([jnp.stack([i[:, 0], i[:, 3], i[:, 4]], -1),
+                       jnp.stack([i[:, 3], i[:, 1], i[:, 5]], -1),
+                       jnp.stack([i[:, 4], i[:, 5], i[:, 2]], -1)], -2)
+  angular = jnp.einsum("bij,bj->bi", inertia, w) + jnp.cross(i[:, 6:9], lin)
+  return jnp.sum(angular, axis=0)
+
+
+def wrench(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, gains: WholeBodyGains):
+  """The force (3,) N and the moment (3,) N·m about the CoM the ground should apply."""
+  force = momentum_rate + jnp.array([0.0, 0.0, mass * dcm.GRAVITY], momentum_rate.dtype)
+  upper = idx.pelvis if idx.torso < 0 else idx.torso
+  moment = (gains.attitude_kp * rotation_error(d.xquat[upper])
+            - gains.momentum_kd * centroidal_momentum(m, d))
+  return force, moment
+
+
+def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, mass, stand_qpos, active,
             gains: WholeBodyGains, swing=None):
-  """Leg torques (12,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
+  """Joint torques (J,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
 
   Returns (τ, the momentum rate the distributed contact forces give, Σf + m g,
-  their CoP (2,) m):
-  the two differ when the request is outside the friction pyramids or moves
-  the CoP off the feet. That realisable rate is the DOB's l̇_a (Eq. 7);
-  compared with the raw request, saturation would read as a disturbance.
-
-  Inverse dynamics with the distributed contact forces f: the accelerations q̈
-  are the least-squares solution of
-  - the floating base's rows of M q̈ + h = Sᵀτ + J_cᵀ f, which hold whatever τ
-    is, so that the contact forces are the ones the dynamics produce;
-  - the corners in contact stay put: J_c q̈ + J̇_c q̇ = 0;
-  - a joint PD towards the stand pose, weighted by `posture_weight`, for the
-    joints the first two leave free (a swing leg);
-  then τ = M q̈ + h − J_cᵀ f on the leg joints.
+  their CoP (2,) m, the `contact.Distribution`): the rate differs from the request
+  where that is outside the feet's contact wrench cones. It is the DOB's l̇_a
+  (Eq. 7); compared with the raw request, saturation would read as a disturbance.
 
   A foot that is not `active` follows `swing`, (position, velocity,
   acceleration) of its sole centre, each (2, 3) for (right, left), by a PD in
-  acceleration, and stays level.
+  acceleration, and stays level (None: it holds still).
 
   Args:
-    idx: `envs.humanoid.env.Indices`; stand_qpos: (nq,) the posture's target.
+    idx: `envs.humanoid.env.Indices`; sole: (2, P, 3) the points of each foot (right,
+      left) where the contact forces act, in its foot site's frame, m (`HumanoidEnv.sole`);
+    stand_qpos: (nq,) the posture's target.
   """
+  dtype = momentum_rate.dtype
   com = d.subtree_com[0]
-  corner_ids = idx.corner_sites.reshape(-1)
-  corners = d.site_xpos[corner_ids]
-  in_contact = jnp.repeat(active, idx.corner_sites.shape[1])
-  force = momentum_rate + jnp.array([0.0, 0.0, mass * dcm.GRAVITY], momentum_rate.dtype)
-  pelvis = idx.pelvis
-  moment = (gains.orientation_kp * _tilt_error(d.xquat[pelvis])
-            - gains.orientation_kd * d.cvel[pelvis, :3])
-  f = distribute(force, moment, corners, com, in_contact, gains)
-  bodies = jnp.asarray(m.site_bodyid)[corner_ids]
-  jac = jax.vmap(lambda p, b: mjx_adapter.jac(m, d, p, b)[0])(corners, bodies)       # (C, nv, 3)
-  jac_dot = jax.vmap(lambda p, b: mjx_adapter.jac_dot(m, d, p, b))(corners, bodies)
-  Jc = jnp.swapaxes(jac, 1, 2).reshape(-1, m.nv)                                # (3C, nv)
-  drift = jnp.einsum("cvk,v->ck", jac_dot, d.qvel).reshape(-1)
+  sites = jnp.asarray(idx.foot_sites)
+  frames = d.site_xmat[sites].reshape(2, 3, 3)
+  corners = (d.site_xpos[sites][:, None] + jnp.einsum("kij,kpj->kpi", frames,
+                                                       jnp.asarray(sole, dtype))).reshape(-1, 3)
+  in_contact = jnp.repeat(active, sole.shape[1])
+  force, moment = wrench(m, d, idx, momentum_rate, mass, gains)
+  dist = contact.distribute(force, moment, corners, com, in_contact, gains.friction,
+                            gains.regularisation, gains.moment_lever)
+  f = dist.forces
+  bodies = jnp.repeat(jnp.asarray(m.site_bodyid)[sites], sole.shape[1])
+  jac = jax.vmap(lambda p, b: mjx_adapter.jac(m, d, p, b)[0])(corners, bodies)  # (C, nv, 3)
+  Jc = jnp.swapaxes(jac, 1, 2).reshape(-1, m.nv)                            # (3C, nv)
   M, h = mjx_adapter.full_m(m, d), d.qfrc_bias
-  contact = Jc.T @ f.reshape(-1)
-  held = jnp.repeat(in_contact, 3).astype(M.dtype)
+  contact_force = Jc.T @ f.reshape(-1)
+  # Equalities: the floating base's dynamics (per unit mass), then each foot's 6-D task.
+  rows, targets = [M[:6] / mass], [(contact_force[:6] - h[:6]) / mass]
+  for k in range(2):
+    A, b = _foot_task(m, d, idx, k, active[k], swing)
+    rows.append(A)
+    targets.append(b)
+  E, e = jnp.concatenate(rows), jnp.concatenate(targets)
+  # Soft tasks: the pelvis's orientation, and the joints' posture.
+  pelvis = idx.pelvis
+  jacr = mjx_adapter.jac(m, d, d.xpos[pelvis], pelvis)[1].T                    # (3, nv)
+  spin = jacr @ d.qvel
+  want = gains.orientation_kp * rotation_error(d.xquat[pelvis]) - gains.orientation_kd * spin
   dadr = jnp.asarray(idx.dadr)
-  joint = jnp.zeros((dadr.shape[0], m.nv), M.dtype).at[jnp.arange(dadr.shape[0]), dadr].set(1.0)
+  joint = jnp.zeros((dadr.shape[0], m.nv), dtype).at[jnp.arange(dadr.shape[0]), dadr].set(1.0)
   posture = (gains.posture_kp * (stand_qpos[idx.qadr] - d.qpos[idx.qadr])
              - gains.posture_kd * d.qvel[idx.dadr])
-  tasks = [(M[:6] / mass, (contact[:6] - h[:6]) / mass, 1.0),
-           (Jc * held[:, None], -drift * held, 1.0),
-           (joint, posture, gains.posture_weight)]
-  if swing is not None:
-    tasks += _swing_tasks(m, d, idx, active, swing)
-  normal = sum(w * A.T @ A for A, _, w in tasks) + 1e-8 * jnp.eye(m.nv, dtype=M.dtype)
-  qacc = jnp.linalg.solve(normal, sum(w * A.T @ b for A, b, w in tasks))
-  gravity = jnp.array([0.0, 0.0, mass * dcm.GRAVITY], f.dtype)
+  w = gains.posture_weight
+  H = jacr.T @ jacr + w * joint.T @ joint + 1e-6 * jnp.eye(m.nv, dtype=dtype)
+  g = jacr.T @ want + w * joint.T @ posture
+  n = E.shape[0]
+  kkt = jnp.block([[H, E.T], [E, jnp.zeros((n, n), dtype)]])
+  qacc = jnp.linalg.solve(kkt, jnp.concatenate([g, e]))[:m.nv]
+  gravity = jnp.array([0.0, 0.0, mass * dcm.GRAVITY], dtype)
   cop = jnp.sum(f[:, 2:] * corners[:, :2], axis=0) / jnp.maximum(jnp.sum(f[:, 2]), 1e-6)
-  return (M @ qacc + h - contact)[dadr], jnp.sum(f, axis=0) - gravity, cop
+  return (M @ qacc + h - contact_force)[dadr], jnp.sum(f, axis=0) - gravity, cop, dist
 
 
 SWING_KP, SWING_KD = 400.0, 40.0     # 1/s², 1/s: the swing foot's position
 LEVEL_KP, LEVEL_KD = 400.0, 40.0     # the swing foot's orientation (kept level)
+HOLD_KP, HOLD_KD = 100.0, 20.0       # 1/s², 1/s: a foot in contact, pressed flat onto the
+                                     #   floor (its height and tilt) and its slip damped
 
 
-def _swing_tasks(m, d, idx, active, swing):
-  """Acceleration tasks of the feet in the air: sole position, and a level sole."""
-  position, velocity, acceleration = swing
-  tasks = []
-  for k in range(2):
-    site = idx.foot_sites[k]
-    body = jnp.asarray(m.site_bodyid)[site]
-    p = d.site_xpos[site]
-    jacp, jacr = mjx_adapter.jac(m, d, p, body)
-    jdp = mjx_adapter.jac_dot(m, d, p, body)
-    v = jacp.T @ d.qvel
-    want = (acceleration[k] + SWING_KP * (position[k] - p) + SWING_KD * (velocity[k] - v)
-            - jdp.T @ d.qvel)
-    R = d.site_xmat[site].reshape(3, 3)
-    tilt = 0.5 * jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    spin = jacr.T @ d.qvel
-    level = -LEVEL_KP * tilt - LEVEL_KD * spin
-    weight = jnp.where(active[k], 0.0, 1.0)
-    tasks += [(jacp.T * weight, want * weight, 1.0), (jacr.T * weight, level * weight, 1.0)]
-  return tasks
+def _foot_task(m, d, idx, k, down, swing):
+  """(6, nv) rows and (6,) targets of foot k's sole frame: held if `down`, else on `swing`."""
+  site = idx.foot_sites[k]
+  body = jnp.asarray(m.site_bodyid)[site]
+  p = d.site_xpos[site]
+  jacp, jacr = mjx_adapter.jac(m, d, p, body)
+  jdp, jdr = mjx_adapter.jac_dot(m, d, p, body)
+  v, spin = jacp.T @ d.qvel, jacr.T @ d.qvel
+  drift = jnp.concatenate([jdp.T @ d.qvel, jdr.T @ d.qvel])
+  R = d.site_xmat[site].reshape(3, 3)
+  tilt = 0.5 * jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+  hold = -HOLD_KD * jnp.concatenate([v, spin]) - HOLD_KP * jnp.concatenate(
+      [jnp.array([0.0, 0.0, 1.0], p.dtype) * p[2], tilt * jnp.array([1.0, 1.0, 0.0], p.dtype)])
+  if swing is None:
+    return jnp.concatenate([jacp.T, jacr.T]), hold - drift
+  position, velocity, acceleration = (x[k] for x in swing)
+  path = jnp.concatenate([acceleration + SWING_KP * (position - p) + SWING_KD * (velocity - v),
+                          -LEVEL_KP * tilt - LEVEL_KD * spin])
+  return jnp.concatenate([jacp.T, jacr.T]), jnp.where(down, hold, path) - drift
 
 
 SWING_HEIGHT = 0.06  # m, the swing foot's apex

@@ -1,7 +1,7 @@
 <!--
-  thor_lite: a 59 kg, 18-DoF humanoid sized after THOR, written for dcmjax.
-  Floating pelvis, a rigid torso (arms and head lumped in), two 6-DoF legs,
-  20 x 10 cm feet that touch the floor at their four corners only.
+  thor_lite: a 59 kg, 21-DoF humanoid sized after THOR, written for dcmjax.
+  Floating pelvis, a torso (arms and head lumped in) on a 3-DoF waist, two 6-DoF
+  legs, 20 x 10 cm feet that touch the floor at their four corners only.
   Units: m, kg, s, rad, N, N*m. Numbers and their reasons: README.md here.
 -->
 <mujoco model="thor_lite">
@@ -42,6 +42,9 @@
     <default class="knee">
       <joint damping="1.0" armature="0.1" range="0 2.4"/>
     </default>
+    <default class="waist">
+      <joint damping="1.0" armature="0.1"/>
+    </default>
     <default class="ankle">
       <joint damping="0.5" armature="0.05"/>
     </default>
@@ -63,8 +66,13 @@
       <geom name="pelvis" type="box" size="0.09 0.14 0.07" material="shell"/>
       <site name="pelvis" pos="0 0 0"/>
 
-      <!-- Rigid torso: trunk, arms and head lumped, 29 kg, box 0.25 x 0.45 x 0.6 m -->
+      <!-- Torso: trunk, arms and head lumped, 29 kg, box 0.25 x 0.45 x 0.6 m, on a
+           waist of three hinges at its base (yaw, then pitch, then roll): the upper
+           body whose rotation makes the centroidal moment (the CMP - CoP offset). -->
       <body name="torso" pos="0 0 0.08">
+        <joint name="waist_yaw" class="waist" axis="0 0 1" range="-0.5 0.5"/>
+        <joint name="waist_pitch" class="waist" axis="0 1 0" range="-0.5 0.5"/>
+        <joint name="waist_roll" class="waist" axis="1 0 0" range="-0.4 0.4"/>
         <inertial pos="0.017 0 0.29" mass="29.0" diaginertia="1.359 1.021 0.640"/>
         <geom name="torso" type="box" pos="0 0 0.3" size="0.125 0.16 0.3" material="shell"/>
         <geom name="head" type="sphere" pos="0 0 0.7" size="0.1" material="shell"/>
@@ -185,13 +193,18 @@
     <motor name="right_knee" joint="right_knee" ctrlrange="-250 250"/>
     <motor name="right_ankle_pitch" joint="right_ankle_pitch" ctrlrange="-150 150"/>
     <motor name="right_ankle_roll" joint="right_ankle_roll" ctrlrange="-100 100"/>
+    <motor name="waist_yaw" joint="waist_yaw" ctrlrange="-150 150"/>
+    <motor name="waist_pitch" joint="waist_pitch" ctrlrange="-250 250"/>
+    <motor name="waist_roll" joint="waist_roll" ctrlrange="-250 250"/>
   </actuator>
 
   <keyframe>
-    <!-- qpos: pelvis xyz, pelvis quat (w x y z), then per leg hip yaw, hip roll,
-         hip pitch, knee, ankle pitch, ankle roll (left, then right). -->
+    <!-- qpos: pelvis xyz, pelvis quat (w x y z), waist yaw, pitch, roll, then per
+         leg hip yaw, hip roll, hip pitch, knee, ankle pitch, ankle roll (left, then
+         right). -->
     <key name="stand"
          qpos="-0.02 0 0.89577 1 0 0 0
+               0 0 0
                0 0 -0.25 0.5 -0.25 0
                0 0 -0.25 0.5 -0.25 0"/>
   </keyframe>
