@@ -113,10 +113,13 @@ class HumanoidPlant:
     landing = (jnp.concatenate([obs.feet, jnp.zeros((2, 1), obs.feet.dtype)], 1),
                jnp.zeros((2, 3), obs.feet.dtype), jnp.zeros((2, 3), obs.feet.dtype))
     swing = jax.tree.map(lambda a, b: jnp.where(command.contact[:, None], a, b), landing, swing)
+    # A swing foot that touches in the second half of its swing has landed early: it is
+    # held where it touched, and may bear load.
+    late = obs.t - lift_time > 0.5 * (command.touchdown - lift_time)
+    active = obs.contact & (command.contact | late)
     tau, realised, cop, _ = wholebody.torques(
         env.mjx_model, data.physics.data, env.idx, env.sole, rate, env.mass,
-        jnp.asarray(env.stand_qpos, obs.com.dtype), command.contact & obs.contact, self.gains,
-        swing)
+        jnp.asarray(env.stand_qpos, obs.com.dtype), active, self.gains, swing)
     physics = env.step(data.physics, tau)
     cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
     return self._state(physics, Metrics(cop, cmp, physics.force, realised), lift, lift_time,
