@@ -5,12 +5,12 @@ footstep, touchdown) into the momentum rate of Eq. 6/8, and
 `wholebody.torques` realises it; a foot commanded up follows
 `wholebody.swing_reference` from where it lifted off to the footstep, landing
 at `touchdown`. The realised CoP, CMP and momentum rate are those of the
-distributed contact forces.
+distributed contact forces; a CMP outside the CoP, within `cmp_offset_max`, is
+a centroidal moment the upper body makes (`wholebody`).
 
 `robot` is read off the model: its mass, the CoM height at the stand
 keyframe, the control period, the right foot's sole corners about its sole
-centre, and no CMP box (the legs alone make no centroidal moment the
-controller may plan with).
+centre (shrunk by `cop_margin`); the CMP box is `cmp_offset_max`.
 """
 
 import importlib.util
@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 from dcmjax import dcm
 from dcmjax.types import Command, Robot, Scenario, support_polygon
@@ -26,6 +27,11 @@ from envs.base import Info, Metrics, State
 from envs.humanoid import model as humanoid_model
 from envs.humanoid import wholebody
 from envs.humanoid.env import COP_MARGIN, IMPLS, HumanoidEnv, PhysicsState
+
+
+# m, |CMP − CoP| per axis (x, y): the box the upper body measurably realises over 0.3 s
+# (tests/test_humanoid_env.py commands its edges).
+CMP_OFFSET_MAX = (0.02, 0.02)
 
 
 class HumanoidData(NamedTuple):
@@ -44,16 +50,19 @@ class HumanoidPlant:
   replan = True              # the footstep re-solved during the swing (see controller)
   sets_initial_state = False  # it starts from its stand keyframe; a scenario gives the pushes
 
-  def __init__(self, env: HumanoidEnv, gains: wholebody.WholeBodyGains | None = None):
+  def __init__(self, env: HumanoidEnv, gains: wholebody.WholeBodyGains | None = None,
+               cmp_offset_max=CMP_OFFSET_MAX):
     self.env = env
     self.gains = wholebody.default_gains() if gains is None else gains
+    self.cmp_offset_max = tuple(float(x) for x in cmp_offset_max)
 
   def tree_flatten(self):
-    return (self.gains,), self.env
+    return (self.gains,), (self.env, self.cmp_offset_max)
 
   @classmethod
-  def tree_unflatten(cls, env, children):
-    return cls(env, *children)
+  def tree_unflatten(cls, static, children):
+    env, box = static
+    return cls(env, *children, cmp_offset_max=box)
 
   @property
   def max_batch(self):
@@ -64,7 +73,7 @@ class HumanoidPlant:
     """The keys it was made with (`make`)."""
     env = self.env
     return dict(impl=env.impl, max_batch=env.worlds, differentiable=env.differentiable,
-                substeps=env.substeps, cop_margin=env.cop_margin)
+                substeps=env.substeps, cop_margin=env.cop_margin, cmp_offset_max=self.cmp_offset_max)
 
   @property
   def render_model(self) -> mujoco.MjModel:
@@ -79,7 +88,7 @@ class HumanoidPlant:
     env = self.env
     f = lambda x: jnp.asarray(x, jnp.float32)
     return Robot(f(env.mass), f(env.stand_com_height), f(env.dt), f(env.foot),
-                 jnp.zeros(2, jnp.float32))
+                 f(self.cmp_offset_max))
 
   def configuration(self, state: State):
     """(nq,) qpos."""
@@ -118,7 +127,7 @@ class HumanoidPlant:
     late = obs.t - lift_time > 0.5 * (command.touchdown - lift_time)
     active = obs.contact & (command.contact | late)
     tau, realised, cop, _ = wholebody.torques(
-        env.mjx_model, data.physics.data, env.idx, env.sole, rate, env.mass,
+        env.mjx_model, data.physics.data, env.idx, env.sole, rate, command.cop, env.mass,
         jnp.asarray(env.stand_qpos, obs.com.dtype), active, self.gains, swing)
     physics = env.step(data.physics, tau)
     cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
@@ -142,11 +151,11 @@ def default_config() -> dict:
   """The bundled thor_lite, the model's own constraint solver, 2 physics steps a control
   step, MJX-JAX on a CPU (`default_impl`)."""
   return dict(impl=None, max_batch=None, differentiable=False, substeps=2,
-              cop_margin=COP_MARGIN, model=None,
+              cop_margin=COP_MARGIN, cmp_offset_max=CMP_OFFSET_MAX, model=None,
               spec=humanoid_model.THOR_LITE_SPEC, gains=None)
 
 
-def make(impl, max_batch, differentiable, substeps, cop_margin, model, spec,
+def make(impl, max_batch, differentiable, substeps, cop_margin, cmp_offset_max, model, spec,
          gains) -> HumanoidPlant:
   """A `HumanoidPlant` on `HumanoidEnv` (float32, built with x64 off); ValueError names a
   bad key.
@@ -155,17 +164,21 @@ def make(impl, max_batch, differentiable, substeps, cop_margin, model, spec,
   max_batch: MJX-Warp's most robots stepped together, which size its contact buffer
   (default 1024); differentiable: one constraint-solver iteration per physics step, so
   that reverse mode runs through it; cop_margin: the CoP's least distance from a sole's
-  edge, m (the controller's foot is the sole shrunk by it); model: a `mujoco.MjModel` or
+  edge, m (the controller's foot is the sole shrunk by it); cmp_offset_max: (2,) m, the
+  CMP box the controller may plan with (|CMP − CoP| per axis, made by the upper body); model: a `mujoco.MjModel` or
   an MJCF path (None:
   thor_lite), named by `spec`.
   """
   impl = default_impl() if impl is None else impl
   if impl not in IMPLS:
     raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
+  box = np.asarray(cmp_offset_max, dtype=float) if np.ndim(cmp_offset_max) == 1 else None
+  if box is None or box.shape != (2,) or not np.all(np.isfinite(box)) or np.any(box < 0):
+    raise ValueError(f"cmp_offset_max: expected (x, y) finite ≥ 0 m, got {cmp_offset_max!r}")
   if isinstance(model, str):
     model = humanoid_model.load_model(model)
   with jax.enable_x64(False):
     env = HumanoidEnv(model, spec, substeps=substeps, differentiable=bool(differentiable),
                       cop_margin=cop_margin,
                       impl=impl, worlds=max_batch if impl == "warp" else None)
-    return HumanoidPlant(env, gains)
+    return HumanoidPlant(env, gains, cmp_offset_max)

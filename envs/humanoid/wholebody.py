@@ -56,7 +56,7 @@ def default_gains(dtype=jnp.float32) -> WholeBodyGains:
   f = lambda x: jnp.asarray(x, dtype)
   return WholeBodyGains(f([200.0, 200.0, 100.0]), f([30.0, 30.0, 20.0]),
                         f([60.0, 60.0, 30.0]), f([6.0, 6.0, 6.0]), f(60.0), f(4.0),
-                        f(1e-3), f(0.7), f(1e-4), f(3.0))
+                        f(1e-3), f(0.7), f(1e-4), f(10.0))
 
 
 def rotation_error(quat):
@@ -78,18 +78,27 @@ def centroidal_momentum(m: mjx.Model, d: mjx.Data):
   return jnp.sum(angular, axis=0)
 
 
-def wrench(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, gains: WholeBodyGains):
-  """The force (3,) N and the moment (3,) N·m about the CoM the ground should apply."""
+def wrench(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, cop, gains: WholeBodyGains):
+  """The force (3,) N and the moment (3,) N·m about the CoM the ground should apply.
+
+  The force's line through the CoM meets the ground at the CMP q; with the
+  resultant at the CoP p (2,) m, its moment about the CoM is (p − q, 0) × f, the
+  centroidal moment of the CMP − CoP offset. The attitude law adds to it.
+  """
   force = momentum_rate + jnp.array([0.0, 0.0, mass * dcm.GRAVITY], momentum_rate.dtype)
+  com = d.subtree_com[0]
+  cmp = com[:2] - com[2] * force[:2] / jnp.maximum(force[2], 1e-6)
+  offset = jnp.concatenate([cop - cmp, jnp.zeros(1, cop.dtype)])
   upper = idx.pelvis if idx.torso < 0 else idx.torso
-  moment = (gains.attitude_kp * rotation_error(d.xquat[upper])
+  moment = (jnp.cross(offset, force) + gains.attitude_kp * rotation_error(d.xquat[upper])
             - gains.momentum_kd * centroidal_momentum(m, d))
   return force, moment
 
 
-def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, mass, stand_qpos, active,
+def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stand_qpos, active,
             gains: WholeBodyGains, swing=None):
-  """Joint torques (J,) that realise `momentum_rate` (3,) N with the feet `active` (2,) down.
+  """Joint torques (J,) that realise `momentum_rate` (3,) N, with the resultant at `cop` (2,) m,
+  the feet `active` (2,) down.
 
   Returns (τ, the momentum rate the distributed contact forces give, Σf + m g,
   their CoP (2,) m, the `contact.Distribution`): the rate differs from the request
@@ -112,7 +121,7 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, mass, stand_qpo
   corners = (d.site_xpos[sites][:, None] + jnp.einsum("kij,kpj->kpi", frames,
                                                        jnp.asarray(sole, dtype))).reshape(-1, 3)
   in_contact = jnp.repeat(active, sole.shape[1])
-  force, moment = wrench(m, d, idx, momentum_rate, mass, gains)
+  force, moment = wrench(m, d, idx, momentum_rate, mass, cop, gains)
   dist = contact.distribute(force, moment, corners, com, in_contact, gains.friction,
                             gains.regularisation, gains.moment_lever)
   f = dist.forces

@@ -58,8 +58,8 @@
     <geom name="floor" type="plane" size="0 0 0.05" material="grid"/>
 
     <!-- Nominal stance (keyframe "stand"): feet centres at (0, +-0.076), hips
-         over the ankles, hip pitch -0.5, knee 1.0, ankle pitch -0.5. -->
-    <body name="pelvis" pos="-0.02 0 0.89657">
+         over the ankles, hip pitch -0.579, knee 1.158, ankle pitch -0.579. -->
+    <body name="pelvis" pos="-0.02 0 0.89597">
       <freejoint name="root"/>
       <!-- 8 kg, box 0.18 x 0.28 x 0.14 m -->
       <inertial pos="0 0 0" mass="8.0" diaginertia="0.0653 0.0347 0.0739"/>
@@ -73,7 +73,7 @@
         <joint name="waist_yaw" class="waist" axis="0 0 1" range="-0.5 0.5"/>
         <joint name="waist_pitch" class="waist" axis="0 1 0" range="-0.5 0.5"/>
         <joint name="waist_roll" class="waist" axis="1 0 0" range="-0.4 0.4"/>
-        <inertial pos="-0.0084 0 0.29" mass="29.0" diaginertia="1.359 1.021 0.640"/>
+        <inertial pos="-0.0178 0 0.29" mass="29.0" diaginertia="1.359 1.021 0.640"/>
         <geom name="torso" type="box" pos="0 0 0.3" size="0.125 0.16 0.3" material="shell"/>
         <geom name="head" type="sphere" pos="0 0 0.7" size="0.1" material="shell"/>
         <geom name="left_arm" type="capsule" fromto="0 0.21 0.55 0 0.21 0.05" size="0.045"/>
@@ -91,16 +91,16 @@
           <geom type="cylinder" size="0.05 0.05" zaxis="1 0 0"/>
           <body name="left_thigh">
             <joint name="left_hip_pitch" class="hip" axis="0 1 0" range="-1.8 0.6"/>
-            <!-- 4.5 kg rod, 0.42 m long, radius 0.06 m -->
-            <inertial pos="0 0 -0.18" mass="4.5" diaginertia="0.0702 0.0702 0.0081"/>
-            <geom type="capsule" fromto="0 0 0 0 0 -0.42" size="0.055"/>
-            <body name="left_shank" pos="0 0 -0.42">
+            <!-- 4.5 kg rod, 0.44 m long, radius 0.06 m -->
+            <inertial pos="0 0 -0.19" mass="4.5" diaginertia="0.0767 0.0767 0.0081"/>
+            <geom type="capsule" fromto="0 0 0 0 0 -0.44" size="0.055"/>
+            <body name="left_shank" pos="0 0 -0.44">
               <joint name="left_knee" class="knee" axis="0 1 0"/>
-              <!-- 2.5 kg rod, 0.42 m long, radius 0.05 m -->
-              <inertial pos="0 0 -0.17" mass="2.5" diaginertia="0.0383 0.0383 0.0031"/>
-              <geom type="capsule" fromto="0 0 0 0 0 -0.42" size="0.045"/>
-              <body name="left_ankle_link" pos="0 0 -0.42">
-                <joint name="left_ankle_pitch" class="ankle" axis="0 1 0" range="-1.0 1.0"/>
+              <!-- 2.5 kg rod, 0.44 m long, radius 0.05 m -->
+              <inertial pos="0 0 -0.18" mass="2.5" diaginertia="0.0418 0.0418 0.0031"/>
+              <geom type="capsule" fromto="0 0 0 0 0 -0.44" size="0.045"/>
+              <body name="left_ankle_link" pos="0 0 -0.44">
+                <joint name="left_ankle_pitch" class="ankle" axis="0 1 0" range="-1.2 1.2"/>
                 <inertial pos="0 0 0" mass="0.3" diaginertia="0.0003 0.0003 0.0003"/>
                 <body name="left_foot">
                   <joint name="left_ankle_roll" class="ankle" axis="1 0 0" range="-0.4 0.4"/>
@@ -136,14 +136,14 @@
           <geom type="cylinder" size="0.05 0.05" zaxis="1 0 0"/>
           <body name="right_thigh">
             <joint name="right_hip_pitch" class="hip" axis="0 1 0" range="-1.8 0.6"/>
-            <inertial pos="0 0 -0.18" mass="4.5" diaginertia="0.0702 0.0702 0.0081"/>
-            <geom type="capsule" fromto="0 0 0 0 0 -0.42" size="0.055"/>
-            <body name="right_shank" pos="0 0 -0.42">
+            <inertial pos="0 0 -0.19" mass="4.5" diaginertia="0.0767 0.0767 0.0081"/>
+            <geom type="capsule" fromto="0 0 0 0 0 -0.44" size="0.055"/>
+            <body name="right_shank" pos="0 0 -0.44">
               <joint name="right_knee" class="knee" axis="0 1 0"/>
-              <inertial pos="0 0 -0.17" mass="2.5" diaginertia="0.0383 0.0383 0.0031"/>
-              <geom type="capsule" fromto="0 0 0 0 0 -0.42" size="0.045"/>
-              <body name="right_ankle_link" pos="0 0 -0.42">
-                <joint name="right_ankle_pitch" class="ankle" axis="0 1 0" range="-1.0 1.0"/>
+              <inertial pos="0 0 -0.18" mass="2.5" diaginertia="0.0418 0.0418 0.0031"/>
+              <geom type="capsule" fromto="0 0 0 0 0 -0.44" size="0.045"/>
+              <body name="right_ankle_link" pos="0 0 -0.44">
+                <joint name="right_ankle_pitch" class="ankle" axis="0 1 0" range="-1.2 1.2"/>
                 <inertial pos="0 0 0" mass="0.3" diaginertia="0.0003 0.0003 0.0003"/>
                 <body name="right_foot">
                   <joint name="right_ankle_roll" class="ankle" axis="1 0 0" range="-0.4 0.4"/>
@@ -169,14 +169,14 @@
 
   <!-- The only collisions: 8 foot corners against the floor, condim 3, friction 1. -->
   <contact>
-    <pair geom1="floor" geom2="left_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="left_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="left_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="left_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="right_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="right_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="right_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="floor" geom2="right_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="left_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="left_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="left_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="left_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="right_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="right_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="right_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="right_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
   </contact>
 
   <!-- Torque motors, gear 1, ctrl in N*m; limits in README.md. -->
@@ -203,9 +203,9 @@
          leg hip yaw, hip roll, hip pitch, knee, ankle pitch, ankle roll (left, then
          right). -->
     <key name="stand"
-         qpos="-0.02 0 0.89657 1 0 0 0
+         qpos="-0.02 0 0.89597 1 0 0 0
                0 0 0
-               0 0 -0.5 1.0 -0.5 0
-               0 0 -0.5 1.0 -0.5 0"/>
+               0 0 -0.579 1.158 -0.579 0
+               0 0 -0.579 1.158 -0.579 0"/>
   </keyframe>
 </mujoco>
