@@ -76,6 +76,7 @@ class Indices(NamedTuple):
   actuators: np.ndarray     # (J,)
   key: int                  # the stand keyframe
   torso: int                # the upper body on the waist (−1: none)
+  upper: int                # how many of the actuated joints (the last) are the upper body's
 
 
 def indices(model: mujoco.MjModel, spec=humanoid_model.THOR_LITE_SPEC) -> Indices:
@@ -91,7 +92,8 @@ def indices(model: mujoco.MjModel, spec=humanoid_model.THOR_LITE_SPEC) -> Indice
                              [site(n) for n in spec.corner_sites[left]]]),
       qadr=qadr, dadr=dadr, actuators=act,
       key=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, spec.stand_key),
-      torso=-1 if spec.torso_body is None else body(spec.torso_body))
+      torso=-1 if spec.torso_body is None else body(spec.torso_body),
+      upper=len(spec.upper_joints))
 
 
 def com_state(m: mjx.Model, d: mjx.Data):

@@ -31,7 +31,7 @@ from envs.humanoid.env import COP_MARGIN, IMPLS, HumanoidEnv, PhysicsState
 
 # m, |CMP − CoP| per axis (x, y): the box the upper body measurably realises over 0.3 s
 # (tests/test_humanoid_env.py commands its edges).
-CMP_OFFSET_MAX = (0.02, 0.02)
+CMP_OFFSET_MAX = (0.01, 0.01)
 
 
 class HumanoidData(NamedTuple):

@@ -45,7 +45,9 @@ class WholeBodyGains(NamedTuple):
   momentum_kd: jax.Array     # (3,) 1/s: ... and damping the centroidal angular momentum
   posture_kp: jax.Array      # () 1/s², joint PD towards the stand pose (an acceleration)
   posture_kd: jax.Array      # () 1/s
-  posture_weight: jax.Array  # () weight of that task beside the pelvis's orientation
+  posture_weight: jax.Array  # () weight of that task beside the pelvis's orientation, legs
+  upper_weight: jax.Array    # () ... and the upper body's joints (the waist): how much of the
+                             #   upper body's turn the pelvis shares
   friction: jax.Array        # () μ of the contact QP's pyramids (below the model's 1.0)
   regularisation: jax.Array  # () ε of the contact QP, relative to its columns' scale
   moment_lever: jax.Array    # () m: the contact QP's moment rows are divided by this;
@@ -56,7 +58,7 @@ def default_gains(dtype=jnp.float32) -> WholeBodyGains:
   f = lambda x: jnp.asarray(x, dtype)
   return WholeBodyGains(f([200.0, 200.0, 100.0]), f([30.0, 30.0, 20.0]),
                         f([60.0, 60.0, 30.0]), f([6.0, 6.0, 6.0]), f(60.0), f(4.0),
-                        f(1e-3), f(0.7), f(1e-4), f(10.0))
+                        f(1e-3), f(0.1), f(0.7), f(1e-4), f(10.0))
 
 
 def rotation_error(quat):
@@ -146,9 +148,10 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   joint = jnp.zeros((dadr.shape[0], m.nv), dtype).at[jnp.arange(dadr.shape[0]), dadr].set(1.0)
   posture = (gains.posture_kp * (stand_qpos[idx.qadr] - d.qpos[idx.qadr])
              - gains.posture_kd * d.qvel[idx.dadr])
-  w = gains.posture_weight
-  H = jacr.T @ jacr + w * joint.T @ joint + 1e-6 * jnp.eye(m.nv, dtype=dtype)
-  g = jacr.T @ want + w * joint.T @ posture
+  upper = jnp.arange(dadr.shape[0]) >= dadr.shape[0] - idx.upper
+  w = jnp.where(upper, gains.upper_weight, gains.posture_weight)[:, None] * joint
+  H = jacr.T @ jacr + joint.T @ w + 1e-6 * jnp.eye(m.nv, dtype=dtype)
+  g = jacr.T @ want + w.T @ posture
   n = E.shape[0]
   kkt = jnp.block([[H, E.T], [E, jnp.zeros((n, n), dtype)]])
   qacc = jnp.linalg.solve(kkt, jnp.concatenate([g, e]))[:m.nv]
