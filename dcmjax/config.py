@@ -55,6 +55,9 @@ class ControllerConfig:
   plan_margin: float = _plain(_PAPER.plan_margin)    # m, CMP box headroom left by the QP
   replan_until: float = _plain(_PAPER.replan_until)  # s of a swing left when replanning stops
   max_steps: int = 2                                 # steps a rollout may take
+  step_choice: str = "capture"  # of the two plans: "capture", one that captures the DCM
+                                #   before a cheaper one (ours); "cost", the cheaper (the
+                                #   paper's); `controller.begin_step`
   replan: bool | None = None  # re-solve the footstep during the swing; None: the plant's
                               #   default (on for the humanoid, off for the reduced-order model)
 
@@ -64,6 +67,7 @@ class ControllerConfig:
   ALTERNATIVES = {"dob.smoothing": (0.0, (0.0, 0.0, 0.0))}
 
 
+STEP_CHOICES = ("capture", "cost")
 CONTROLLER_KEYS = tuple(f.name for f in dataclasses.fields(ControllerConfig))
 
 
@@ -83,6 +87,9 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
                                       f"unknown key {unknown[0]!r}")
                        + f" (keys: {', '.join(cls._fields)})")
     fields[name] = cls(**{k: f(v) for k, v in value.items()})
+  if config.step_choice not in STEP_CHOICES:
+    raise ValueError(f"step_choice: expected one of {', '.join(STEP_CHOICES)}, got "
+                     f"{config.step_choice!r}")
   try:
     params = controller.ControllerParams(
         **fields, Q=f(config.Q), R=f(config.R), C=f(config.C), step_min=f(config.step_min),
@@ -90,7 +97,8 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
         timing=trajectory.StepTiming(f(config.swing), f(config.double_support),
                                      f(config.final_double_support)),
         preview=f(config.preview), plan_margin=f(config.plan_margin),
-        replan_until=f(config.replan_until))
+        replan_until=f(config.replan_until),
+        capture_first=f(float(config.step_choice == "capture")))
   except (TypeError, ValueError) as e:
     raise ValueError(f"controller config: not numbers ({e})") from None
   reference = dict(_paths(controller.default_params()))

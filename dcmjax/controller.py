@@ -57,6 +57,10 @@ class ControllerParams(NamedTuple):
   replan_until: jax.Array    # () s: with replanning on (a loop option), the footstep is
                              #   re-solved each control step of a swing until this much of it
                              #   is left (ours; keep it > ln 2/ω, see `replan_step`)
+  capture_first: jax.Array   # () 1: of the two plans (either foot as stance), one whose DCM
+                             #   at heel strike the new stance can hold is taken before one
+                             #   that is cheaper (ours, the default); 0: the cheaper, as the
+                             #   paper (`begin_step`)
 
 
 def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
@@ -68,7 +72,7 @@ def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
       timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), preview=f(0.0),
-      plan_margin=f(0.005), replan_until=f(0.25))
+      plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
 
@@ -92,6 +96,8 @@ def check_params(params: ControllerParams):
   for name in ("preview", "plan_margin", "replan_until"):
     if np.asarray(getattr(params, name)) < 0:
       raise ValueError(f"{name}: must be ≥ 0")
+  if np.asarray(params.capture_first) not in (0.0, 1.0):
+    raise ValueError(f"capture_first: must be 0 or 1, got {np.asarray(params.capture_first)}")
 
 
 class ControllerState(NamedTuple):
@@ -182,9 +188,28 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   return state.pending | (obs.contact[0] & obs.contact[1] & outside & ~swinging)
 
 
+def captures(robot: Robot, params: ControllerParams, plan: step.StepPlan, stance_pos,
+             stance):
+  """() bool: after heel strike the DCM of `plan` (ξ_f) needs no further step: it lies
+  within the double support of the stance foot (at `stance_pos`, foot `stance`) and the
+  footstep, grown by the CMP box and the trigger margin (what `needs_step` asks of a
+  DCM after a step)."""
+  feet = jnp.where((jnp.arange(2) == stance)[:, None], stance_pos, plan.footstep)
+  support = support_polygon(robot.foot, feet, jnp.array([True, True]))
+  offset = plan.xi_f - polygon.project(plan.xi_f, support)
+  return jnp.all(jnp.abs(offset) <= robot.cmp_offset_max + params.trigger_margin)
+
+
 def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
                obs: Observation) -> ControllerState:
-  """Starts a step: both QPs, the cheaper converged plan, its trajectory.
+  """Starts a step: both QPs (either foot as stance), a converged plan, its trajectory.
+
+  The choice (`capture_first` 1, the default): of the converged plans, those
+  that capture the DCM (`captures`), else all of them; of those the cheaper.
+  A lateral push then steps the foot on the push's side outwards, not the far
+  foot inwards (the bounds keep a footstep from crossing the stance foot:
+  `step_min` y > 0), whatever the costs. With `capture_first` 0 it is the
+  cheaper converged plan, the paper's rule.
 
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
@@ -192,9 +217,13 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   plans = jax.vmap(step.solve)(problems(robot, params, state, obs))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
       (state.forced < 0) | (jnp.arange(2) == state.forced))
+  captured = jax.vmap(captures, (None, None, 0, 0, 0))(robot, params, plans, obs.feet,
+                                                       jnp.arange(2))
+  preferred = allowed & (captured | (params.capture_first < 0.5))
+  pool = jnp.where(jnp.any(preferred), preferred, allowed)
   # Ties (within 1e-4 of the cost: a push straight ahead) go to the right foot as
   # stance, the left foot stepping, as in the paper's examples.
-  stance = jnp.argmin(jnp.where(allowed, plans.cost * jnp.array([1.0, 1.0 + 1e-4]),
+  stance = jnp.argmin(jnp.where(pool, plans.cost * jnp.array([1.0, 1.0 + 1e-4]),
                                 jnp.inf)).astype(jnp.int32)
   feasible = jnp.any(allowed)
   max_steps = state.step_foot.shape[0]

@@ -29,7 +29,10 @@ contract above, with `steps` the steps taken: `foot`, `position` where it
 landed, `start_position` where it stood before, `time` of heel strike, s;
 and `momentum_rate_error_rms`, N per axis: the measured momentum rate less
 the push and less the rate the whole-body controller's contact forces were
-to realise),
+to realise), `stance_slip_max` (m) and `stance_yaw_max` (rad), the most a foot slides and
+turns within one stretch of touching the floor (`stance_motion`), and
+`cmp_offset_realised_max` ((2,) m), the largest |CMP − CoP| per axis the contact forces
+made (the upper body's centroidal moment),
 and, from `dcmjax simulate`, `simulate.png` (Fig. 10/12 style: x and y
 against time, and a top view), `dob.png` and `simulate.json` (every series).
 Recovered: the rollout's outcome (`dcmjax.rollout.Outcome`: at rest inside
@@ -149,6 +152,22 @@ STEP_PUSHES = {"step-forward": ((140.0, 0.0, 0.3, 0.25),),
                "step-diagonal": ((120.0, 0.0, 0.3, 0.25), (110.0, 90.0, 0.3, 0.25))}
 
 
+def stance_motion(feet, contact, yaw):
+  """(slide m, turn rad): the most a foot moves within one stretch of touching the floor,
+  from where it was when that stretch began, over both feet; feet (T, 2, 2) m, contact
+  (T, 2) bool, yaw (T, 2) rad."""
+  slide = turn = 0.0
+  for f in range(2):
+    touching = np.asarray(contact[:, f], bool)
+    begins = touching & ~np.concatenate([[False], touching[:-1]])
+    phase = np.cumsum(begins)
+    for p in np.unique(phase[touching]):
+      rows = np.flatnonzero(touching & (phase == p))
+      slide = max(slide, float(np.linalg.norm(feet[rows, f] - feet[rows[0], f], axis=-1).max()))
+      turn = max(turn, float(np.abs(np.angle(np.exp(1j * (yaw[rows, f] - yaw[rows[0], f])))).max()))
+  return slide, turn
+
+
 def _rms(error, rows):
   return np.sqrt(np.mean(error[rows] ** 2, axis=0)).tolist()
 
@@ -157,6 +176,7 @@ def run_step(name: str, out_dir: str, video: str | None = None,
              gains: str | None = None) -> dict:
   from dcmjax import config as config_lib
   from dcmjax import simulate
+  from envs.humanoid import model as humanoid_model
 
   config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
                                    horizon=HORIZON)
@@ -184,6 +204,13 @@ def run_step(name: str, out_dir: str, video: str | None = None,
       "momentum_rate_error_rms": _rms(series["ldot"] - series["push"] - series["realised_rate"],
                                       series["contact"].any(axis=1) & finite),
   }
+  slide, turn = stance_motion(series["feet"], series["contact"],
+                              humanoid_model.foot_yaw(humanoid_model.load_model(),
+                                                      series["configuration"]))
+  standing = series["contact"].any(axis=1) & finite
+  summary.update(
+      stance_slip_max=slide, stance_yaw_max=turn,
+      cmp_offset_realised_max=np.abs(series["cmp"] - series["cop"])[standing].max(axis=0).tolist())
   with open(os.path.join(out_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=2, allow_nan=False)
   print(f"wrote {out_dir}/summary.json")

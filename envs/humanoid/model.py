@@ -153,3 +153,20 @@ def joint_indices(model: mujoco.MjModel, spec: HumanoidSpec = THOR_LITE_SPEC):
   dadr = np.array([model.jnt_dofadr[j] for j in joints])
   act = np.array([_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in spec.actuators])
   return qadr, dadr, act
+
+
+def foot_yaw(model: mujoco.MjModel, qpos, spec: HumanoidSpec = THOR_LITE_SPEC) -> np.ndarray:
+  """(T, 2) the feet's yaw (right, left), rad, at each (nq,) row of `qpos` (T, nq): the
+  angle of the foot site's x axis about world z (C MuJoCo's kinematics)."""
+  qpos = np.asarray(qpos, dtype=float)
+  if qpos.ndim != 2 or qpos.shape[1] != model.nq:
+    raise ValueError(f"qpos: expected (T, {model.nq}), got {qpos.shape}")
+  sites = [_id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in reversed(spec.foot_sites)]
+  data = mujoco.MjData(model)
+  yaw = np.empty((len(qpos), 2))
+  for k, q in enumerate(qpos):
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    R = data.site_xmat[sites].reshape(2, 3, 3)
+    yaw[k] = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+  return yaw
