@@ -52,3 +52,62 @@ def test_dob_experiment_refuses_a_video_before_running(tmp_path, capsys):
   assert cli.main(["experiment", "dob", "--out", str(tmp_path), "--video", "x.gif"]) == 2
   assert "--video" in capsys.readouterr().err
   assert not (tmp_path / "summary.json").exists()
+
+
+def test_the_upper_body_realises_the_cmp_box_for_0p3_s():
+  """The CMP commanded `cmp_offset_max` beyond the CoP at the support polygon's edge, in
+  each of ±x and ±y, for 0.3 s in double support: the CMP the physics makes (from the
+  measured momentum rate, not from the controller's plan) is the commanded one within
+  3 mm, the CMP − CoP offset the physics makes (from the centroidal angular momentum's
+  rate, (L̇_y, −L̇_x)/f_z) is most of the box, the waist stays inside its range and the feet
+  hold."""
+  import jax
+  import jax.numpy as jnp
+
+  import envs
+  from dcmjax import dcm
+  from dcmjax.types import Command, quiet_stance
+  from envs.humanoid import wholebody
+
+  plant = envs.make("humanoid")
+  env, box = plant.env, np.asarray(plant.cmp_offset_max)
+  steps = round(0.3 / env.dt)
+  directions = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+  def run(u):
+    state = plant.reset(jax.random.PRNGKey(0), quiet_stance(push.make_schedule(
+        [0.0], [0.0], [0.0], [1.0])))
+    feet = state.obs.feet
+    support = plant.robot.foot.max(axis=0) + jnp.array([0.0, 0.076])
+    cop = 0.5 * (feet[0] + feet[1]) + u * support
+    cmp = cop + u * jnp.asarray(box, jnp.float32)
+    command = Command(cop=cop, cmp=cmp, vrp_z=state.obs.com[2], contact=jnp.array([True, True]),
+                      footstep=feet[1], touchdown=jnp.asarray(1e3, jnp.float32))
+    momentum = lambda s: wholebody.centroidal_momentum(env.mjx_model, s.data.physics.data)
+
+    def tick(carry, _):
+      s, L = carry
+      s = plant.step(s, command)
+      weight = s.obs.ldot[2] + env.mass * dcm.GRAVITY
+      made = s.obs.com[:2] - s.obs.com[2] * s.obs.ldot[:2] / weight
+      dL = (momentum(s) - L) / env.dt
+      offset = jnp.array([dL[1], -dL[0]]) / weight
+      return (s, momentum(s)), (made, offset, s.data.physics.data.qpos[jnp.asarray(
+          env.idx.qadr[-env.idx.upper:])], s.obs.feet - feet)
+
+    _, out = jax.lax.scan(tick, (state, momentum(state)), None, length=steps)
+    return cmp, out
+
+  with plant.scope():
+    cmp, (made, offset, upper, slip) = jax.jit(jax.vmap(run))(directions)
+  cmp, made, offset, upper, slip = map(np.asarray, (cmp, made, offset, upper, slip))
+  u = np.asarray(directions)
+  realised = np.einsum("dti,di->dt", offset[:, 1:], u)      # along each command, m
+  print("\nCMP box", box, "m; realised offset along it, mean per direction",
+        np.round(realised.mean(axis=1), 4), "min", np.round(realised.min(axis=1), 4))
+  np.testing.assert_allclose(made[:, 1:], np.broadcast_to(cmp[:, None], made[:, 1:].shape),
+                             atol=3e-3)
+  assert np.all(realised.mean(axis=1) > 0.7 * np.einsum("i,di->d", box, np.abs(u)))
+  ranges = env.model.jnt_range[[env.model.dof_jntid[d] for d in env.idx.dadr[-env.idx.upper:]]]
+  assert np.all(upper > ranges[:, 0]) and np.all(upper < ranges[:, 1])
+  assert np.abs(slip).max() < 2e-3

@@ -119,3 +119,17 @@ def test_malformed_or_missing_mjcf_raises_value_error(tmp_path):
     hm.load_model(bad)
   with pytest.raises(ValueError, match="not found"):
     hm.load_model(tmp_path / "missing.xml")
+
+
+def test_foot_yaw_is_the_pelvis_turn_at_stand(model):
+  """Turning the whole stand pose by θ about z turns both feet by θ (closed form)."""
+  stand = hm.stand_data(model).qpos.copy()
+  rows = []
+  for theta in (0.0, 0.3, -1.2, 3.0):
+    q = stand.copy()
+    q[3:7] = [np.cos(theta / 2), 0.0, 0.0, np.sin(theta / 2)]
+    rows.append(q)
+  yaw = hm.foot_yaw(model, np.array(rows))
+  np.testing.assert_allclose(yaw, np.repeat([[0.0], [0.3], [-1.2], [3.0]], 2, axis=1), atol=1e-9)
+  with pytest.raises(ValueError, match="qpos"):
+    hm.foot_yaw(model, stand)
