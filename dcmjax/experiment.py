@@ -30,7 +30,7 @@ landed, `start_position` where it stood before, `time` of heel strike, s;
 and `momentum_rate_error_rms`, N per axis: the measured momentum rate less
 the push and less the rate the whole-body controller's contact forces were
 to realise), `stance_slip_max` (m) and `stance_yaw_max` (rad), the most a foot slides and
-turns within one stretch of touching the floor (`stance_motion`), and
+turns within one stretch of standing on the floor (`stance_motion`), and
 `cmp_offset_realised_max` ((2,) m), the largest |CMP − CoP| per axis the contact forces
 made (the upper body's centroidal moment),
 and, from `dcmjax simulate`, `simulate.png` (Fig. 10/12 style: x and y
@@ -152,13 +152,14 @@ STEP_PUSHES = {"step-forward": ((140.0, 0.0, 0.3, 0.25),),
                "step-diagonal": ((120.0, 0.0, 0.3, 0.25), (110.0, 90.0, 0.3, 0.25))}
 
 
-def stance_motion(feet, contact, yaw):
-  """(slide m, turn rad): the most a foot moves within one stretch of touching the floor,
-  from where it was when that stretch began, over both feet; feet (T, 2, 2) m, contact
-  (T, 2) bool, yaw (T, 2) rad."""
+def stance_motion(feet, contact, yaw, swinging):
+  """(slide m, turn rad): the most a foot moves within one stretch of standing on the
+  floor, from where it was when that stretch began, over both feet; feet (T, 2, 2) m,
+  contact (T, 2) bool, yaw (T, 2) rad; swinging (T, 2) bool, the rows from a foot's
+  commanded lift-off to its heel strike (a foot leaving the floor is not standing)."""
   slide = turn = 0.0
   for f in range(2):
-    touching = np.asarray(contact[:, f], bool)
+    touching = np.asarray(contact[:, f], bool) & ~np.asarray(swinging[:, f], bool)
     begins = touching & ~np.concatenate([[False], touching[:-1]])
     phase = np.cumsum(begins)
     for p in np.unique(phase[touching]):
@@ -185,7 +186,9 @@ def run_step(name: str, out_dir: str, video: str | None = None,
   outcome, series = simulate.run(config, out_dir, video)
   t = series["t"]
   steps = []
+  swinging = np.zeros(series["contact"].shape, bool)
   for _, foot, position, lift, strike in simulate.steps_taken(outcome, config.swing):
+    swinging[(t >= lift) & (t < strike), ("right", "left").index(foot)] = True
     before = max(int(np.searchsorted(t, lift)) - 1, 0)  # the last row before lift-off
     steps.append({"foot": foot, "position": position.tolist(),
                   "start_position": series["feet"][before, ("right", "left").index(foot)].tolist(),
@@ -204,9 +207,8 @@ def run_step(name: str, out_dir: str, video: str | None = None,
       "momentum_rate_error_rms": _rms(series["ldot"] - series["push"] - series["realised_rate"],
                                       series["contact"].any(axis=1) & finite),
   }
-  slide, turn = stance_motion(series["feet"], series["contact"],
-                              humanoid_model.foot_yaw(humanoid_model.load_model(),
-                                                      series["configuration"]))
+  yaw = humanoid_model.foot_yaw(humanoid_model.load_model(), series["configuration"])
+  slide, turn = stance_motion(series["feet"], series["contact"], yaw, swinging)
   standing = series["contact"].any(axis=1) & finite
   summary.update(
       stance_slip_max=slide, stance_yaw_max=turn,
