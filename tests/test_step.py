@@ -140,27 +140,33 @@ def _gradient_problem():
                      np.array([0.05, 0.02]), np.array([2.0, 0.3]), np.array([0.5, 0.4]))
 
 
-@pytest.mark.parametrize("field", ["xi0", "omega", "swing_time", "cmp_offset_max", "step_min",
-                                   "step_max", "Q", "R", "C"])
-def test_gradients_match_central_differences(field):
+GRADIENT_FIELDS = ("xi0", "omega", "swing_time", "cmp_offset_max", "step_min", "step_max", "Q",
+                   "R", "C")
+
+
+def test_gradients_match_central_differences():
+  """Every input field at once: one program for the loss, one for its gradient."""
   problem = check_problem(_gradient_problem())
   probe = jnp.array([1.0, -0.7])
 
-  def loss(value):
-    plan = solve_step(problem._replace(**{field: value}))
+  @jax.jit
+  def loss(fields):
+    plan = solve_step(problem._replace(**fields))
     return (plan.footstep @ probe + 0.3 * plan.cop @ probe + plan.cmp0 @ probe + plan.cost)
 
-  x = getattr(problem, field)
-  grad = jax.grad(loss)(x)
+  x = {f: jnp.asarray(getattr(problem, f), jnp.float64) for f in GRADIENT_FIELDS}
+  grad = jax.jit(jax.grad(loss))(x)
   h = 1e-6
-  flat = np.ravel(np.asarray(x))
-  fd = []
-  for i in range(flat.size):
-    e = np.zeros_like(flat)
-    e[i] = h
-    up, down = (jnp.asarray((flat + s * e).reshape(np.shape(x))) for s in (1, -1))
-    fd.append((loss(up) - loss(down)) / (2 * h))
-  np.testing.assert_allclose(np.ravel(grad), fd, rtol=1e-5, atol=1e-7)
+  for field in GRADIENT_FIELDS:
+    flat = np.ravel(np.asarray(x[field]))
+    fd = []
+    for i in range(flat.size):
+      e = np.zeros_like(flat)
+      e[i] = h
+      up, down = ({**x, field: jnp.asarray((flat + s * e).reshape(np.shape(x[field])))}
+                  for s in (1, -1))
+      fd.append((loss(up) - loss(down)) / (2 * h))
+    np.testing.assert_allclose(np.ravel(grad[field]), fd, rtol=1e-5, atol=1e-7, err_msg=field)
 
 
 def test_gradient_reaches_the_limits():

@@ -68,8 +68,8 @@ def test_the_loop_matches_rollout(problem64):
 
 
 def test_gradient_matches_central_differences(problem64):
-  """Every entry of the tuned pytree, float64, relative error ≤ 1e-4; reverse mode
-  (`jax.grad` of the loss) and forward mode (`tune.loss_and_grad`, what `fit` uses).
+  """Every entry of the tuned pytree, float64, relative error ≤ 1e-4: forward mode
+  (`tune.loss_and_grad`, what `fit` uses; reverse mode in the slow test below).
 
   The loss is piecewise smooth: the trigger's control step, the QP's stance foot
   and the fall's control step are piecewise constant in the gains, and a
@@ -87,12 +87,9 @@ def test_gradient_matches_central_differences(problem64):
   flat, unravel = ravel_pytree(params0)
   names = [f"{n}[{i}]" for n, leaf in zip(tune.names(params0), jax.tree.leaves(params0))
            for i in range(max(1, np.size(leaf)))]
-  value, grad = jax.value_and_grad(lambda x: tune.objective(problem64, unravel(x)))(flat)
-  grad = np.asarray(grad)
+  _, forward, _, _ = tune.loss_and_grad(problem64, params0)
+  grad = np.asarray(ravel_pytree(forward)[0])
   assert np.all(np.isfinite(grad)), dict(zip(names, grad))  # through the fall too
-  forward_value, forward, _, _ = tune.loss_and_grad(problem64, params0)
-  np.testing.assert_allclose(float(forward_value), float(value), rtol=1e-12)
-  np.testing.assert_allclose(np.asarray(ravel_pytree(forward)[0]), grad, rtol=1e-9, atol=1e-15)
   base = _events(tune.evaluate(problem64, params0)[1])
   rel = 1e-4
   fd = np.zeros_like(grad)
@@ -146,8 +143,21 @@ def test_cma_es_and_random_search_on_a_quadratic():
   assert losses[0] == f(np.zeros(6)) and min(losses) < losses[0]
 
 
-def test_fit_lowers_the_loss_and_keeps_the_bounds():
-  problem = tune.make_problem("lip", PUSHES, horizon=1.0)
+@pytest.mark.slow
+def test_reverse_mode_matches_forward_mode(problem64):
+  """`jax.grad` of the loss (reverse mode, its own program of minutes) against forward mode."""
+  params0 = tune.from_controller(problem64.base)
+  flat, unravel = ravel_pytree(params0)
+  value, grad = jax.value_and_grad(lambda x: tune.objective(problem64, unravel(x)))(flat)
+  assert np.all(np.isfinite(np.asarray(grad)))
+  forward_value, forward, _, _ = tune.loss_and_grad(problem64, params0)
+  np.testing.assert_allclose(float(forward_value), float(value), rtol=1e-12)
+  np.testing.assert_allclose(np.asarray(ravel_pytree(forward)[0]), grad, rtol=1e-9, atol=1e-15)
+
+
+def test_fit_lowers_the_loss_and_keeps_the_bounds(problem64):
+  """On the float64 problem: its derivatives' program is the one the test above compiled."""
+  problem = problem64
   params0 = tune.from_controller(problem.base)
   space = tune.search_space(params0)
   tuned, hist = tune.fit(problem, params0, steps=4, learning_rate=0.1, space=space)

@@ -26,6 +26,10 @@ from jax.flatten_util import ravel_pytree
 
 from dcmjax import controller, tune
 
+# The humanoid's loss, its forward-mode derivatives and its check each compile for
+# minutes on a 2-core CPU: those tests run with `pytest -m slow` (README, Tests).
+SLOW = pytest.mark.slow
+
 HORIZON = 0.3  # s: 38 control steps of 8 ms
 # Held without a step (magnitude N, direction deg, onset s, duration s): the loss
 # is smooth in the gains here (no trigger, no QP, no fall).
@@ -53,6 +57,7 @@ def at_paper(standing):
   return float(value), np.asarray(ravel_pytree(grad)[0], float), terms, outcome
 
 
+@SLOW
 def test_the_loss_is_a_finite_scalar_on_the_paper_gains(standing, at_paper):
   loss, params0, problem, space = standing
   assert problem.model == "humanoid" and problem.replan and problem.size == 2
@@ -71,6 +76,7 @@ def test_the_loss_is_a_finite_scalar_on_the_paper_gains(standing, at_paper):
   assert "gains.k_xi[2]" in space.names and len(space.names) == 23
 
 
+@SLOW
 def test_forward_gradient_agrees_with_central_differences(standing, at_paper):
   """In θ = ln p: dL/dθ = p·dL/dp against (L(p e^δ) − L(p e^−δ))/2δ, every entry."""
   loss, params0, _, space = standing
@@ -104,6 +110,7 @@ def test_forward_gradient_agrees_with_central_differences(standing, at_paper):
     assert g[space.names.index(name)] == 0.0, name
 
 
+@SLOW
 def test_a_baseline_runs_on_the_humanoid(standing):
   """`baseline` (CMA-ES, random search) evaluates the humanoid's loss (the forward program
   of the loss test above): its first point is the paper's gains."""
@@ -113,6 +120,7 @@ def test_a_baseline_runs_on_the_humanoid(standing):
   np.testing.assert_allclose(hist.loss[0], float(loss(params0)), rtol=1e-6)
 
 
+@SLOW
 def test_no_nan_where_a_rollout_falls(standing):
   _, params0, problem, space = standing
   falling = tune.make_problem("humanoid", FALLING, horizon=HORIZON)
@@ -128,6 +136,7 @@ def test_no_nan_where_a_rollout_falls(standing):
   assert float(terms.fall[0]) > 1e3 * float(terms.fall[1])
 
 
+@SLOW
 def test_run_writes_gains_results_and_the_check(tmp_path, standing):
   out = str(tmp_path / "tune")
   # x64 is on (conftest): the humanoid's parts run in float32 all the same.
@@ -185,6 +194,7 @@ def test_bad_input():
     tune.run("humanoid", "unused", check_on=("thor",))
 
 
+@SLOW
 def test_bad_loss_input(standing):
   loss, params0, _, _ = standing
   with pytest.raises(ValueError, match="unknown parameter 'k_p'"):
