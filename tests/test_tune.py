@@ -155,9 +155,9 @@ def test_reverse_mode_matches_forward_mode(problem64):
   np.testing.assert_allclose(np.asarray(ravel_pytree(forward)[0]), grad, rtol=1e-9, atol=1e-15)
 
 
-def test_fit_lowers_the_loss_and_keeps_the_bounds(problem64):
-  """On the float64 problem: its derivatives' program is the one the test above compiled."""
-  problem = problem64
+def test_fit_lowers_the_loss_and_keeps_the_bounds():
+  """The float32 problem `run` makes below (one derivatives' program for both)."""
+  problem = tune.make_problem("lip", PUSHES, horizon=1.0)
   params0 = tune.from_controller(problem.base)
   space = tune.search_space(params0)
   tuned, hist = tune.fit(problem, params0, steps=4, learning_rate=0.1, space=space)
