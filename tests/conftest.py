@@ -1,36 +1,25 @@
-"""Shared test set-up: float64 available, a compilation cache for the session, and the
-humanoid's closed-loop runs that several test files read (one compiled program).
+"""Shared test set-up: float64 available, and the humanoid's closed-loop runs that several
+test files read (one compiled program).
 
-JAX's persistent compilation cache: where DCMJAX_JAX_CACHE names a folder, that one (reruns
-then skip compiling); where it is unset, a fresh folder for this session, which the
-pytest-xdist workers share (a program one worker compiled, another loads) and which is
-removed at the end, so every run starts from an empty cache; set but empty, none. The CLI,
-which the tests call, reads the same variable (`dcmjax.cli`)."""
+JAX's persistent compilation cache is on only where DCMJAX_JAX_CACHE names its folder
+(then reruns skip compiling): in a long suite, XLA:CPU has aborted while serialising a
+large humanoid program for the cache, and within one run the compiled programs are
+shared in memory anyway."""
 
 import json
 import os
-import shutil
 import sys
-import tempfile
 
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-_SESSION_CACHE = None
-if "DCMJAX_JAX_CACHE" not in os.environ:  # workers inherit the controller's folder
-  _SESSION_CACHE = os.environ["DCMJAX_JAX_CACHE"] = tempfile.mkdtemp(prefix="dcmjax-jax-cache-")
-if os.environ["DCMJAX_JAX_CACHE"]:
+if os.environ.get("DCMJAX_JAX_CACHE"):
   jax.config.update("jax_compilation_cache_dir", os.environ["DCMJAX_JAX_CACHE"])
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-def pytest_unconfigure(config):
-  if _SESSION_CACHE is not None:
-    shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
-
-
+else:
+  os.environ["DCMJAX_JAX_CACHE"] = ""  # the CLI's cache off too (`dcmjax.cli`)
 sys.path.insert(0, os.path.dirname(__file__))
 
 HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
