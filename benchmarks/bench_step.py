@@ -1,4 +1,4 @@
-"""Benchmark of the reactive-step QP (issue 2): dcmjax against quadprog and qpax.
+"""Benchmark of the reactive-step QP: dcmjax against quadprog and qpax.
 
 Times `jax.jit(jax.vmap(dcmjax.step.solve))` over batches of random problems
 (tests/reference.py) in float32 and float64, one unvmapped jitted solve, quadprog

@@ -1,4 +1,4 @@
-"""Gain tuning (issue 5): the loss's gradients against central differences, no NaN through
+"""Gain tuning: the loss's gradients against central differences, no NaN through
 falls, the loop against `rollout.rollout`, the optimisers, `run`'s files and bad input."""
 
 import json

@@ -1,4 +1,4 @@
-"""MJX-Warp (issue 6) against MJX-JAX and MuJoCo C: the mass matrix, and the full stack's
+"""MJX-Warp against MJX-JAX and MuJoCo C: the mass matrix, and the full stack's
 closed loop on the humanoid. Warp runs on the CPU too (slowly), so this runs in CI."""
 
 import jax
