@@ -10,9 +10,16 @@ import json
 import os
 import sys
 
-import jax
-import numpy as np
-import pytest
+# XLA:CPU's backend optimisation off: compiling is most of the suite's time, and this
+# takes about a fifth off the reduced-order loop's compile without slowing the humanoid's
+# runs measurably. Before jax is imported, so the CPU client reads it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                             " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 if os.environ.get("DCMJAX_JAX_CACHE"):

@@ -36,7 +36,8 @@ np.savez(sys.argv[1] + "/tune.npz", terms=np.stack(terms), recovered=outcome.rec
 @pytest.fixture(scope="module")
 def four_devices(tmp_path_factory):
   out = tmp_path_factory.mktemp("four")
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+  flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+  env = dict(os.environ, XLA_FLAGS=flags.strip(),
              JAX_PLATFORMS="cpu",
              PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
   done = subprocess.run([sys.executable, "-c", f"CONFIG = {CONFIG!r}\n" + SCRIPT, str(out)],
