@@ -4,7 +4,7 @@ One subprocess runs with XLA_FLAGS=--xla_force_host_platform_device_count=4
 (the flag must be set before JAX starts): a capture sweep, whose chunks'
 scenarios `rollout.shard` splits over the 4 CPU devices, and the tuning loss,
 whose scenario axis `tune.make_problem` shards. This process, on one device,
-runs the same; every outcome array must agree bit for bit.
+runs the same; the discrete outcomes must agree bit for bit, the rest to float32 rounding.
 """
 
 import os
@@ -50,9 +50,12 @@ def test_four_devices_give_the_single_device_map(four_devices, tmp_path):
   assert len(jax.devices()) == 1
   single = capture.run(capture.CaptureConfig(**CONFIG), str(tmp_path / "one.npz"), progress=False)
   four = four_devices[0]
-  for key in ("recovered", "reason", "steps", "step_foot", "step_pos", "step_time",
-              "fall_time", "time_to_rest", "peak_dcm_error"):
+  # Discrete outcomes bit for bit; positions and times to float32 rounding (the devices'
+  # shares compile to programs of another batch size, whose float sums may round apart).
+  for key in ("recovered", "reason", "steps", "step_foot"):
     np.testing.assert_array_equal(four[key], single[key], err_msg=key)
+  for key in ("step_pos", "step_time", "fall_time", "time_to_rest", "peak_dcm_error"):
+    np.testing.assert_allclose(four[key], single[key], rtol=1e-5, atol=1e-6, err_msg=key)
   assert 0 < single["recovered"].mean() < 1  # a map with both outcomes
 
 
