@@ -85,7 +85,8 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
     lifted = mjx.forward(env.mjx_model, state.data.replace(qpos=state.data.qpos.at[2].add(1.0)))
     state = state._replace(data=lifted,
                            momentum=env.mass * humanoid.com_state(env.mjx_model, lifted)[1])
-    state = jax.lax.fori_loop(0, 3, lambda _, s: env.step(s, jnp.zeros(len(env.idx.actuators))), state)
+    still = jnp.zeros(len(env.idx.actuators))
+    state = jax.lax.fori_loop(0, 3, lambda _, s: env.step(s, still), state)
     return state, env.reset(key, quiet_stance(push.push(0.0, 0.0))).obs
 
   with jax.enable_x64(False):
