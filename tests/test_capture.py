@@ -155,8 +155,8 @@ def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
 
 
 def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_path):
-  """`--model humanoid`: the same .npz contract and PNG, its plant keys from the model;
-  no push is held without a step, 140 N forward is recovered by a step (as in the
+  """`--model humanoid`: the same .npz contract and PNG, its plant keys from the model
+  (its CMP box the plant's); 140 N forward is recovered by a step (as in the
   step-forward experiment) and 280 N sideways is not."""
   import jax
   out = tmp_path / "humanoid.npz"
@@ -166,7 +166,9 @@ def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_p
     result = capture.run(config, str(out), progress=False)
   assert os.path.getsize(str(out)[:-4] + ".png") > 10_000
   saved = json.loads(str(np.load(out)["config"]))
-  assert saved["model"] == "humanoid" and saved["cmp_offset_max"] == [0.0, 0.0]
+  from envs.humanoid.plant import CMP_OFFSET_MAX
+  assert saved["model"] == "humanoid"
+  np.testing.assert_allclose(saved["cmp_offset_max"], CMP_OFFSET_MAX)
   assert abs(saved["dt"] - 0.008) < 1e-9
   assert result["recovered"].shape == (4, 3)
   directions, magnitudes = result["direction"], result["magnitude"]

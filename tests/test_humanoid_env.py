@@ -9,7 +9,7 @@ import pytest
 from dcmjax.types import quiet_stance
 from envs import humanoid, push
 
-KP, KD = 2000.0, 40.0  # a stiff joint PD about the stand pose: a plant check, not the controller
+KP, KD = 1000.0, 20.0  # a stiff joint PD about the stand pose: a plant check, not the controller
 
 
 @pytest.fixture(scope="module")

@@ -74,7 +74,7 @@ def test_stand_touches_the_ground_at_the_eight_corners_only(model):
 def test_pd_with_gravity_compensation_holds_stand_for_2s(model):
   """Model check only: joint PD + qfrc_bias feedforward, torques clipped to the limits."""
   d = hm.stand_data(model)
-  qadr, dadr, act = hm.leg_indices(model)
+  qadr, dadr, act = hm.joint_indices(model)
   q_ref, z0 = d.qpos[qadr].copy(), d.qpos[2]
   lo, hi = model.actuator_ctrlrange[act].T
   kp, kd = 2000.0, 40.0   # N*m/rad, N*m*s/rad

@@ -68,7 +68,7 @@ def test_push_arrow_is_drawn(model, stand):
 def test_bad_inputs(model, stand, tmp_path):
   qpos = walk(stand)
   gif = tmp_path / "x.gif"
-  with pytest.raises(ValueError, match=r"qpos: expected shape \(T, 19\)"):
+  with pytest.raises(ValueError, match=rf"qpos: expected shape \(T, {model.nq}\)"):
     video.render(model, stand, gif, dt=0.1)
   with pytest.raises(ValueError, match=r"qpos: expected shape"):
     video.render(model, qpos[:, :7], gif, dt=0.1)

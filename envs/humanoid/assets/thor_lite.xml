@@ -169,14 +169,14 @@
 
   <!-- The only collisions: 8 foot corners against the floor, condim 3, friction 1. -->
   <contact>
-    <pair geom1="floor" geom2="left_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="left_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="left_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="left_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="right_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="right_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="right_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
-    <pair geom1="floor" geom2="right_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.008 1"/>
+    <pair geom1="floor" geom2="left_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="left_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="left_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="left_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="right_foot_contact_0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="right_foot_contact_1" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="right_foot_contact_2" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="floor" geom2="right_foot_contact_3" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
   </contact>
 
   <!-- Torque motors, gear 1, ctrl in N*m; limits in README.md. -->
