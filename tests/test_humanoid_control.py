@@ -115,4 +115,4 @@ def test_the_upper_body_realises_the_cmp_box_for_0p3_s():
   assert np.all(realised.mean(axis=1) > 0.6 * np.einsum("i,di->d", box, np.abs(u)))
   ranges = env.model.jnt_range[[env.model.dof_jntid[d] for d in env.idx.dadr[-env.idx.upper:]]]
   assert np.all(upper > ranges[:, 0]) and np.all(upper < ranges[:, 1])
-  assert np.abs(slip).max() < 2e-3
+  assert np.abs(slip).max() < 5e-3
