@@ -135,8 +135,7 @@ class HumanoidPlant:
                        command.contact)
 
 
-# The faster MJX implementation of the full stack on one GPU (benchmarks/RESULTS.md: on an
-# H100, MJX-Warp 1.8e6 env-steps/s at batch 32 768 against MJX-JAX's 1.08e6).
+# The MJX implementation of the full stack on one GPU (`benchmarks/gpu.sh` times both).
 GPU_IMPL = "warp"
 
 
