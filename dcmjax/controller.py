@@ -206,10 +206,10 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
 
   The choice (`capture_first` 1, the default): of the converged plans, those
   that capture the DCM (`captures`), else all of them; of those the cheaper.
-  A lateral push then steps the foot on the push's side outwards, not the far
-  foot inwards (the bounds keep a footstep from crossing the stance foot:
-  `step_min` y > 0), whatever the costs. With `capture_first` 0 it is the
-  cheaper converged plan, the paper's rule.
+  A plan that leaves the DCM to a further step is taken only where neither
+  captures; the bounds keep a footstep from crossing the stance foot
+  (`step_min` y > 0). With `capture_first` 0 it is the cheaper converged
+  plan, the paper's rule.
 
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.

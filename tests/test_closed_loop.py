@@ -209,6 +209,65 @@ def test_lateral_push_picks_the_inward_right_step():
   assert x > 0.15 and -0.076 < y < 0.0
 
 
+def test_step_choice_takes_a_capturing_plan_first():
+  """`captures` against an independent test (the point in the hull of the double support's
+  corners each moved by the corners of the CMP box grown by the trigger margin, a
+  Minkowski sum), and `begin_step`'s choice against the rule (capture first, then
+  cost; "cost": the cheaper) over random DCM states on the humanoid-sized foot and a
+  1 cm box, where both rules' plans are computed."""
+  from scipy.spatial import Delaunay
+
+  from dcmjax import config as config_lib
+  from dcmjax import step
+
+  robot = PLANT.robot._replace(foot=jnp.asarray(polygon.rectangle((0.0, 0.0), 0.17, 0.07)),
+                               cmp_offset_max=jnp.full(2, 0.01, jnp.float32))
+  feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
+  rng = np.random.default_rng(3)
+  xi = jnp.asarray(rng.uniform(-0.3, 0.3, (300, 2)), jnp.float32)
+  v = jnp.asarray(rng.uniform(-1.0, 1.0, (300, 2)), jnp.float32)
+
+  def choose(params, xi, v):
+    omega = jnp.sqrt(9.81 / robot.height)
+    obs = types.Observation(jnp.float32(0.0), jnp.concatenate([xi - v / omega, robot.height[None]]),
+                            jnp.concatenate([v, jnp.zeros(1)]), feet, jnp.array([True, True]),
+                            jnp.zeros(3))
+    state = controller.init(robot, params, obs, False, 0, 2)
+    plans = jax.vmap(step.solve)(controller.problems(robot, params, state, obs))
+    captured = jax.vmap(controller.captures, (None, None, 0, 0, 0))(robot, params, plans, feet,
+                                                                    jnp.arange(2))
+    chosen = controller.begin_step(robot, params, state, obs)
+    return plans, captured, chosen.stance
+
+  run = jax.jit(jax.vmap(choose, (None, 0, 0)))
+  plans, captured, stance = run(PARAMS, xi, v)
+  grow = float(robot.cmp_offset_max[0] + PARAMS.trigger_margin)
+  box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * grow
+  checked = 0
+  for i in range(xi.shape[0]):
+    for k in range(2):
+      if not bool(plans.converged[i, k]):
+        continue
+      placed = np.where((np.arange(2) == k)[:, None], np.asarray(feet),
+                        np.asarray(plans.footstep[i, k]))
+      corners = np.concatenate([np.asarray(robot.foot) + f for f in placed])
+      grown = (corners[:, None] + box[None]).reshape(-1, 2)
+      inside = Delaunay(grown).find_simplex(np.asarray(plans.xi_f[i, k], float)) >= 0
+      assert bool(captured[i, k]) == inside, (i, k)
+      checked += 1
+  assert checked > 400
+  cost = np.where(np.asarray(plans.converged), np.asarray(plans.cost) * [1.0, 1.0 + 1e-4], np.inf)
+  ok = np.asarray(plans.converged)
+  pool = np.where((ok & np.asarray(captured)).any(1, keepdims=True), ok & np.asarray(captured), ok)
+  np.testing.assert_array_equal(np.asarray(stance)[ok.any(1)],
+                                np.argmin(np.where(pool, cost, np.inf), 1)[ok.any(1)])
+  cheaper = config_lib.to_params(config_lib.ControllerConfig(step_choice="cost"))
+  _, _, stance_cost = run(cheaper, xi, v)
+  np.testing.assert_array_equal(np.asarray(stance_cost)[ok.any(1)], np.argmin(cost, 1)[ok.any(1)])
+  with pytest.raises(ValueError, match="step_choice"):
+    config_lib.to_params(config_lib.ControllerConfig(step_choice="nearest"))
+
+
 def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
   scen = pushes([0.0, 900.0], [0.0, 1.0], duration=0.5)
   scen = scen._replace(com_vel=scen.com_vel.at[0].set(jnp.nan))
