@@ -67,3 +67,10 @@ def test_push_schedule_impulse_and_force():
 def test_bad_push_is_a_clear_error(kwargs, field):
   with pytest.raises(ValueError, match=field):
     push.make_schedule(**kwargs)
+
+
+@pytest.mark.parametrize("box", [(0.01,), (0.01, -0.01), (0.01, float("nan")), "x"])
+def test_bad_humanoid_cmp_box_is_a_clear_error(box):
+  import envs
+  with pytest.raises(ValueError, match="cmp_offset_max"):
+    envs.make("humanoid", cmp_offset_max=box)

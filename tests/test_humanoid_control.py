@@ -93,9 +93,10 @@ def test_the_upper_body_realises_the_cmp_box_for_0p3_s():
       s = plant.step(s, command)
       weight = s.obs.ldot[2] + env.mass * dcm.GRAVITY
       made = s.obs.com[:2] - s.obs.com[2] * s.obs.ldot[:2] / weight
-      dL = (momentum(s) - L) / env.dt
+      L_next = momentum(s)
+      dL = (L_next - L) / env.dt
       offset = jnp.array([dL[1], -dL[0]]) / weight
-      return (s, momentum(s)), (made, offset, s.data.physics.data.qpos[jnp.asarray(
+      return (s, L_next), (made, offset, s.data.physics.data.qpos[jnp.asarray(
           env.idx.qadr[-env.idx.upper:])], s.obs.feet - feet)
 
     _, out = jax.lax.scan(tick, (state, momentum(state)), None, length=steps)

@@ -30,7 +30,7 @@ from envs.humanoid.env import COP_MARGIN, IMPLS, HumanoidEnv, PhysicsState
 
 
 # m, |CMP − CoP| per axis (x, y): the box the upper body measurably realises over 0.3 s
-# (tests/test_humanoid_env.py commands its edges).
+# (tests/test_humanoid_control.py commands its edges).
 CMP_OFFSET_MAX = (0.01, 0.01)
 
 
@@ -164,15 +164,17 @@ def make(impl, max_batch, differentiable, substeps, cop_margin, cmp_offset_max, 
   (default 1024); differentiable: one constraint-solver iteration per physics step, so
   that reverse mode runs through it; cop_margin: the CoP's least distance from a sole's
   edge, m (the controller's foot is the sole shrunk by it); cmp_offset_max: (2,) m, the
-  CMP box the controller may plan with (|CMP − CoP| per axis, made by the upper body); model: a `mujoco.MjModel` or
-  an MJCF path (None:
-  thor_lite), named by `spec`.
+  CMP box the controller may plan with (|CMP − CoP| per axis, made by the upper body);
+  model: a `mujoco.MjModel` or an MJCF path (None: thor_lite), named by `spec`.
   """
   impl = default_impl() if impl is None else impl
   if impl not in IMPLS:
     raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
-  box = np.asarray(cmp_offset_max, dtype=float) if np.ndim(cmp_offset_max) == 1 else None
-  if box is None or box.shape != (2,) or not np.all(np.isfinite(box)) or np.any(box < 0):
+  try:
+    box = np.asarray(cmp_offset_max, dtype=float)
+  except (TypeError, ValueError):
+    box = np.full(0, np.nan)
+  if box.shape != (2,) or not np.all(np.isfinite(box)) or np.any(box < 0):
     raise ValueError(f"cmp_offset_max: expected (x, y) finite ≥ 0 m, got {cmp_offset_max!r}")
   if isinstance(model, str):
     model = humanoid_model.load_model(model)
