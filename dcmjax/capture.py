@@ -436,20 +436,21 @@ def analytic(config: CaptureConfig, directions):
                                           config.cmp_offset_max, config.step_min,
                                           config.step_max, config.omega, config.swing)
     return {"analytic_offset": d1, "analytic_zero_step": d0}
-  # Push space, no step: with the CMP held at the edge of the double-support
-  # polygon ⊕ B (support function h from the CoM), a push F for τ leaves
-  # ξ(τ) = (F/(mω²) − h)(e^{ωτ} − 1), which the CMP can hold iff ≤ h:
-  # F ≤ m ω² h / (1 − e^{−ωτ}).
+  # Push space, no step. A push F along u for τ, from rest at o (the feet's mean), gives
+  # ξ(τ) − o = (e^{ωτ} − 1)(F u/(mω²) − (r̄ − o)), r̄ in H = double-support polygon ⊕ B
+  # (the CMP's weighted mean over the push). The CMP holds ξ(τ) iff it lies in H, so
+  # iff F u/(mω²) ∈ (H − o)·e^{ωτ}/(e^{ωτ} − 1): F ≤ m ω² ρ / (1 − e^{−ωτ}), ρ the
+  # distance from o to H's boundary along u (`capturability.ray_exit`; not the support
+  # function, which lets one axis borrow the other's room).
   feet = np.concatenate([corners, np.asarray(config.other_foot_corners, float)])
   hull = capturability.minkowski_sum(capturability.convex_hull(feet),
                                      capturability.convex_hull(
                                          np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) *
                                          np.asarray(config.cmp_offset_max, float)))
-  u = np.stack([np.cos(directions), np.sin(directions)], -1)
-  support = np.max((hull - feet.mean(0)) @ u.T, axis=0)
+  reach = capturability.ray_exit(feet.mean(0), directions, hull)
   tau = float(np.asarray(config.duration, float)[0])
   scale = config.mass * config.omega**2 / (1.0 - math.exp(-config.omega * tau))
-  return {"analytic_zero_step_magnitude": scale * support}
+  return {"analytic_zero_step_magnitude": scale * reach}
 
 
 def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:

@@ -58,6 +58,33 @@ def test_paper_weights_coverage_is_reported(dcm_maps, capsys):
   assert np.all(coverage > 0)  # at least the origin is recovered everywhere
 
 
+def test_push_bound_without_a_step_is_the_largest_push_the_cmp_can_hold():
+  """The push-space bound against the rectangle's per-axis closed form, and against an
+  integration of the DCM under the best CMP (each axis at its edge): just below the bound
+  the DCM ends the push inside polygon ⊕ box, just above it outside."""
+  m, omega, tau, box, half = 59.0, 3.23, 0.25, 0.05, np.array([0.1, 0.05])
+  foot = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+  config = capture.CaptureConfig(
+      corners=tuple(map(tuple, foot + [0, -0.076])), duration=(tau,), mass=m, omega=omega,
+      other_foot_corners=tuple(map(tuple, foot + [0, 0.076])), cmp_offset_max=(box, box))
+  theta = np.radians([0.0, 20.0, 45.0, 60.0, 90.0, 135.0, -100.0])
+  bound = capture.analytic(config, theta)["analytic_zero_step_magnitude"]
+  room = np.array([half[0] + box, 0.076 + half[1] + box])  # H = [−room, room], m
+  u = np.stack([np.cos(theta), np.sin(theta)], -1)
+  scale = m * omega**2 / (1 - np.exp(-omega * tau))
+  with np.errstate(divide="ignore"):
+    np.testing.assert_allclose(bound, scale * np.min(room / np.abs(u), axis=1), rtol=1e-12)
+
+  cmp = np.sign(np.round(u, 12)) * room  # H's edge towards the push, per pushed axis
+
+  def end_of_push(force):  # ξ̇ = ω(ξ − r) + F/(mω), from rest at the feet's mean
+    xi, steps = np.zeros((len(theta), 2)), 20_000
+    for _ in range(steps):
+      xi = xi + tau / steps * (omega * (xi - cmp) + force[:, None] * u / (m * omega))
+    return np.max(np.abs(xi) / room, axis=1)  # ≤ 1: inside H
+  assert np.all(end_of_push(0.995 * bound) < 1) and np.all(end_of_push(1.005 * bound) > 1)
+
+
 def test_npz_schema(dcm_maps):
   reach, _, out = dcm_maps
   data = np.load(out / "reach.npz")
