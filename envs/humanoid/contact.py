@@ -78,27 +78,54 @@ def _line_search(A, w, eps, z, direction):
 
   φ'(t) = Σ_j b_j max(c_j − t b_j, 0) − directionᵀ(w + ε z) − t ε‖direction‖², with
   c = −Aᵀz and b = Aᵀ direction, is piecewise linear and non-increasing, with breaks at
-  t_j = c_j / b_j: its root is found on the last piece where φ' ≥ 0.
+  t_j = c_j / b_j: its root is found on the last piece where φ' ≥ 0, from the largest
+  point t0 where φ' ≥ 0 to the next larger point (a max and a min over the points: the
+  pieces they would have in sorted order, without sorting).
   """
   c, b = -(A.T @ z), A.T @ direction
   base = direction @ (w + eps * z)
   curve = eps * jnp.sum(direction**2)
-  slope = lambda t: jnp.sum(b * jnp.maximum(c - t * b, 0.0)) - base - t * curve
   breaks = jnp.where(b != 0, c / jnp.where(b != 0, b, 1.0), 0.0)
-  points = jnp.sort(jnp.concatenate([jnp.zeros(1, z.dtype), jnp.maximum(breaks, 0.0)]))
-  values = jax.vmap(slope)(points)
-  last = jnp.max(jnp.where(values >= 0, jnp.arange(points.shape[0]), 0))
-  t0, v0 = points[last], values[last]
-  # The piece after t0 (to the next break, or unbounded): its active set is that just past t0.
-  n = points.shape[0]
-  has_next = last + 1 < n
-  nxt = points[jnp.minimum(last + 1, n - 1)]
+  points = jnp.concatenate([jnp.zeros(1, z.dtype), jnp.maximum(breaks, 0.0)])
+  # φ' at every point, its sum over j as one matrix-vector product (a dot is several times
+  # cheaper on a CPU than a vmapped sum).
+  values = jnp.maximum(c - points[:, None] * b, 0.0) @ b - base - points * curve
+  # The largest point where φ' ≥ 0 (0, the first point, when none is: then t = 0 below).
+  rising = values >= 0
+  t0 = jnp.max(jnp.where(rising, points, 0.0))
+  v0 = jnp.max(jnp.where(rising & (points == t0), values, -jnp.inf))
+  # The piece after t0 (to the next point, or unbounded): its active set is that just past t0.
+  later = points > t0
+  has_next = jnp.any(later)
+  nxt = jnp.min(jnp.where(later, points, jnp.inf))
   mid = jnp.where(has_next, 0.5 * (t0 + nxt), t0 + 1.0)
   used = (c - mid * b) > 0
   decline = jnp.sum(jnp.where(used, b * b, 0.0)) + curve
   t = t0 + jnp.maximum(v0, 0.0) / jnp.maximum(decline, jnp.finfo(z.dtype).tiny)
   t = jnp.where(has_next, jnp.minimum(t, nxt), t)
   return jnp.where(values[0] > 0, t, 0.0)
+
+
+def _small_solve(a, b):
+  """x with a x = b, a (n, n) small (here 6 × 6): Gaussian elimination with partial
+  pivoting, as LAPACK's getrf/getrs, unrolled over the columns. Under vmap it is a few
+  dozen elementwise batched ops, several times cheaper on a CPU than a batched LAPACK call
+  for matrices this small."""
+  n = a.shape[-1]
+  m = jnp.concatenate([a, b[:, None]], axis=1)  # the trailing block [a | b] still to reduce
+  pivots = []                                   # the rows of [U | y], each from its diagonal on
+  for k in range(n):
+    p = jnp.argmax(jnp.abs(m[:, 0]))
+    pivot = m[p]
+    m = jnp.where((jnp.arange(n - k) == p)[:, None], m[0], m)  # row p takes the old top row
+    pivots.append(pivot)
+    m = m[1:, 1:] - (m[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
+  x = []  # x_{n−1}, x_{n−2}, ...: back substitution
+  for k in reversed(range(n)):
+    row = pivots[k]
+    rest = row[1:-1] @ jnp.stack(x[::-1]) if x else 0.0
+    x.append((row[-1] - rest) / row[0])
+  return jnp.stack(x[::-1])
 
 
 def solve(A, w, eps, iterations: int = 16, tolerance: float = 1e-4):
@@ -109,14 +136,14 @@ def solve(A, w, eps, iterations: int = 16, tolerance: float = 1e-4):
   dtype = w.dtype
   eye = jnp.eye(A.shape[0], dtype=dtype)
   # Start at the unconstrained least squares, λ = −Aᵀz0 with z0 = −(AAᵀ + ε)⁻¹ w.
-  z = -jnp.linalg.solve(A @ A.T + eps * eye, w)
+  z = -_small_solve(A @ A.T + eps * eye, w)
 
   def newton(_, z):
     lam = jnp.maximum(-(A.T @ z), 0.0)
     grad = A @ lam - w - eps * z
     used = (lam > 0).astype(dtype)
     hess = (A * used) @ A.T + eps * eye
-    direction = jnp.linalg.solve(hess, grad)
+    direction = _small_solve(hess, grad)
     return z + _line_search(A, w, eps, z, direction) * direction
 
   z = jax.lax.fori_loop(0, iterations, newton, z)
