@@ -443,10 +443,9 @@ def analytic(config: CaptureConfig, directions):
   # distance from o to H's boundary along u (`capturability.ray_exit`; not the support
   # function, which lets one axis borrow the other's room).
   feet = np.concatenate([corners, np.asarray(config.other_foot_corners, float)])
+  box = polygon.rectangle((0.0, 0.0), *(2.0 * np.asarray(config.cmp_offset_max, float)))
   hull = capturability.minkowski_sum(capturability.convex_hull(feet),
-                                     capturability.convex_hull(
-                                         np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) *
-                                         np.asarray(config.cmp_offset_max, float)))
+                                     capturability.convex_hull(box))
   reach = capturability.ray_exit(feet.mean(0), directions, hull)
   tau = float(np.asarray(config.duration, float)[0])
   scale = config.mass * config.omega**2 / (1.0 - math.exp(-config.omega * tau))
