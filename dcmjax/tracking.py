@@ -60,8 +60,8 @@ def paper_pi_gains(dtype=jnp.float32) -> PIGains:
 
 def paper_dob_params(dtype=jnp.float32) -> DOBParams:
   """The paper gives the deadband and k_d = 0.7 in z; x-y use k_d = 1 (full
-  compensation) and the cutoff is ours (5 Hz): the paper states neither."""
-  return DOBParams(cutoff=jnp.asarray(5.0, dtype), deadband=jnp.array([3.0, 5.0, 20.0], dtype),
+  compensation) and the cutoff is ours (20 Hz): the paper states neither."""
+  return DOBParams(cutoff=jnp.asarray(20.0, dtype), deadband=jnp.array([3.0, 5.0, 20.0], dtype),
                    k_d=jnp.array([1.0, 1.0, 0.7], dtype))
 
 

@@ -154,7 +154,7 @@ def test_quiet_standing_stays_put_and_the_dob_sees_the_push(push_sweep):
   magnitudes, _, out, rec = push_sweep
   assert bool(out.recovered[5]) and float(out.time_to_rest[5]) <= 0.01
   np.testing.assert_allclose(np.asarray(rec.xi[5, :, :2]), 0.0, atol=1e-6)
-  # Push of 30 N for 0.25 s: the DOB's filtered estimate reaches it (5 Hz, 32 ms time constant).
+  # Push of 30 N for 0.25 s: the DOB's filtered estimate reaches it (20 Hz, 8 ms time constant).
   t = np.asarray(rec.t[6])
   during = (t > 0.25) & (t < 0.35)
   np.testing.assert_allclose(np.asarray(rec.disturbance[6, during, 0]), 30.0, rtol=0.03)

@@ -121,7 +121,7 @@ def test_outcome_matches_the_series(paper_run):
 def test_dob_tracks_the_push(paper_run):
   _, s = _load(paper_run[0])
   start = np.concatenate([[0.0], s["t"][:-1]])
-  late = (start > 0.3) & (start < 0.345)  # 0.2 s into the push: past the 5 Hz filter's rise
+  late = (start > 0.3) & (start < 0.345)  # past the 20 Hz filter's rise
   np.testing.assert_allclose(s["disturbance"][late, :2],
                              np.broadcast_to([120.0, 110.0], (late.sum(), 2)), rtol=0.05)
   after = start > 1.0

@@ -113,7 +113,7 @@ def _contact(d: mjx.Data, corner_sites):
 
 
 IMPLS = ("jax", "warp")
-COP_MARGIN = 0.015  # m: the CoP's least distance from a sole's edge
+COP_MARGIN = 0.01  # m: the CoP's least distance from a sole's edge
 
 
 class HumanoidEnv:

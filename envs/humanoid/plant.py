@@ -39,6 +39,8 @@ class HumanoidData(NamedTuple):
   lift: jax.Array       # (2, 2) m, each foot's position at its last lift-off
   lift_time: jax.Array  # (2,) s, the time of it
   down: jax.Array       # (2,) bool, the last commanded contact
+  held: jax.Array       # (2,) bool, the feet the last step held on the floor
+  held_yaw: jax.Array   # (2,) rad, each foot's yaw when it was last put down (held from)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -94,9 +96,9 @@ class HumanoidPlant:
     """(nq,) qpos."""
     return state.data.physics.data.qpos
 
-  def _state(self, physics, metrics, lift, lift_time, down) -> State:
+  def _state(self, physics, metrics, lift, lift_time, down, held, held_yaw) -> State:
     obs = physics.obs
-    return State(HumanoidData(physics, lift, lift_time, down), obs, metrics,
+    return State(HumanoidData(physics, lift, lift_time, down, held, held_yaw), obs, metrics,
                  Info(support_polygon(self.robot.foot, obs.feet, obs.contact)))
 
   def reset(self, key, scenario: Scenario) -> State:
@@ -104,7 +106,11 @@ class HumanoidPlant:
     obs = physics.obs
     zeros = lambda n: jnp.zeros(n, obs.com.dtype)
     return self._state(physics, Metrics(zeros(2), zeros(2), zeros(3), zeros(3)), obs.feet,
-                       zeros(2), obs.contact)
+                       zeros(2), obs.contact, jnp.ones(2, bool), self._feet_yaw(physics))
+
+  def _feet_yaw(self, physics):
+    frames = physics.data.site_xmat[jnp.asarray(self.env.idx.foot_sites)].reshape(2, 3, 3)
+    return jax.vmap(wholebody.heading)(frames)
 
   def step(self, state: State, command: Command) -> State:
     env, obs, data = self.env, state.obs, state.data
@@ -126,13 +132,14 @@ class HumanoidPlant:
     # held where it touched, and may bear load.
     late = obs.t - lift_time > 0.5 * (command.touchdown - lift_time)
     active = obs.contact & (command.contact | late)
+    held_yaw = jnp.where(active & ~data.held, self._feet_yaw(data.physics), data.held_yaw)
     tau, realised, cop, _ = wholebody.torques(
         env.mjx_model, data.physics.data, env.idx, env.sole, rate, command.cop, env.mass,
-        jnp.asarray(env.stand_qpos, obs.com.dtype), active, self.gains, swing)
+        jnp.asarray(env.stand_qpos, obs.com.dtype), active, self.gains, swing, held_yaw)
     physics = env.step(data.physics, tau)
     cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
     return self._state(physics, Metrics(cop, cmp, physics.force, realised), lift, lift_time,
-                       command.contact)
+                       command.contact, active, held_yaw)
 
 
 # The MJX implementation of the full stack on one GPU (`benchmarks/gpu.sh` times both).

@@ -17,7 +17,8 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
    - the floating base's rows of M q̈ + h = Sᵀτ + J_cᵀ f (so that the contact
      forces are the ones the dynamics produce, whatever τ is),
    - each foot in contact held still (its sole frame's 6-D acceleration
-     −J̇q̇), and each foot in the air on its path (`swing_reference`), level;
+     −J̇q̇, less a PD that presses it flat and holds its yaw where it was put
+     down), and each foot in the air on its path (`swing_reference`), level;
    and, of those, best meet the pelvis's orientation PD (an acceleration) and
    a weak joint PD towards the stand pose. Then τ = M q̈ + h − J_cᵀ f on the
    actuated joints. The waist is left to take the moment the feet make, as
@@ -98,7 +99,7 @@ def wrench(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, cop, gains: Whol
 
 
 def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stand_qpos, active,
-            gains: WholeBodyGains, swing=None):
+            gains: WholeBodyGains, swing=None, held_yaw=None):
   """Joint torques (J,) that realise `momentum_rate` (3,) N, with the resultant at `cop` (2,) m,
   the feet `active` (2,) down.
 
@@ -135,7 +136,8 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   # Equalities: the floating base's dynamics (per unit mass), then each foot's 6-D task.
   rows, targets = [M[:6] / mass], [(contact_force[:6] - h[:6]) / mass]
   for k in range(2):
-    A, b = _foot_task(m, d, idx, k, active[k], swing)
+    A, b = _foot_task(m, d, idx, k, active[k], swing,
+                      jnp.zeros((), dtype) if held_yaw is None else held_yaw[k])
     rows.append(A)
     targets.append(b)
   E, e = jnp.concatenate(rows), jnp.concatenate(targets)
@@ -161,13 +163,20 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
 
 
 SWING_KP, SWING_KD = 400.0, 40.0     # 1/s², 1/s: the swing foot's position
-LEVEL_KP, LEVEL_KD = 400.0, 40.0     # the swing foot's orientation (kept level)
+LEVEL_KP, LEVEL_KD = 400.0, 40.0     # the swing foot's orientation (kept level, yaw 0), and
+                                     #   a held foot's yaw
 HOLD_KP, HOLD_KD = 100.0, 20.0       # 1/s², 1/s: a foot in contact, pressed flat onto the
                                      #   floor (its height and tilt) and its slip damped
 
 
-def _foot_task(m, d, idx, k, down, swing):
-  """(6, nv) rows and (6,) targets of foot k's sole frame: held if `down`, else on `swing`."""
+def heading(R):
+  """The yaw (rad) of a frame with rotation matrix R (3, 3): its x axis's angle about z."""
+  return jnp.arctan2(R[1, 0], R[0, 0])
+
+
+def _foot_task(m, d, idx, k, down, swing, held_yaw):
+  """(6, nv) rows and (6,) targets of foot k's sole frame: held if `down` (its yaw at
+  `held_yaw`, rad), else on `swing`."""
   site = idx.foot_sites[k]
   body = jnp.asarray(m.site_bodyid)[site]
   p = d.site_xpos[site]
@@ -177,8 +186,10 @@ def _foot_task(m, d, idx, k, down, swing):
   drift = jnp.concatenate([jdp.T @ d.qvel, jdr.T @ d.qvel])
   R = d.site_xmat[site].reshape(3, 3)
   tilt = 0.5 * jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-  hold = -HOLD_KD * jnp.concatenate([v, spin]) - HOLD_KP * jnp.concatenate(
-      [jnp.array([0.0, 0.0, 1.0], p.dtype) * p[2], tilt * jnp.array([1.0, 1.0, 0.0], p.dtype)])
+  turn = jnp.sin(heading(R) - held_yaw)
+  hold = -HOLD_KD * jnp.concatenate([v, spin[:2]]) - HOLD_KP * jnp.concatenate(
+      [jnp.array([0.0, 0.0, 1.0], p.dtype) * p[2], tilt[:2]])
+  hold = jnp.concatenate([hold, -LEVEL_KP * turn[None] - LEVEL_KD * spin[2:]])
   if swing is None:
     return jnp.concatenate([jacp.T, jacr.T]), hold - drift
   position, velocity, acceleration = (x[k] for x in swing)
