@@ -37,7 +37,7 @@ def test_dob_experiment_writes_the_summary_contract(humanoid_runs):
                       "applied_impulse"}
     assert s["steps"] == []  # the trigger is off
   # With the DOB the robot stands through all four pushes and ends where it started;
-  # without it (k_d = 0) the PI law alone falls behind the 75 N push.
+  # without it (k_d = 0) the PI law alone lets the DCM stray further.
   s = summary["with_dob"]
   assert not s["fell"] and s["recovered"]
   np.testing.assert_allclose(s["applied_impulse"], impulse, atol=1e-3)
