@@ -170,7 +170,9 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   """() bool: a step starts now (the trigger, in double support, or a pending step).
 
   Standing, the trigger is the paper's: the DCM more than `trigger_margin`
-  outside the support polygon. After a step the plan itself may leave the
+  outside the support polygon; and, where the CMP box is smaller than that
+  margin, the DCM outside polygon ⊕ CMP box, where the CMP can no longer hold
+  it (ours; with the paper's 5 cm box the first test always fires first). After a step the plan itself may leave the
   DCM outside the polygon, within the CMP box (the footstep rule puts r_cmp,f
   beside the new foot), so there it is the DCM more than `trigger_margin`
   outside polygon ⊕ CMP box: the DCM's offset from its projection on the
@@ -181,7 +183,8 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   offset = xi - polygon.project(xi, support)
   margin = params.trigger_margin
   outside = jnp.where(state.stepping, jnp.any(jnp.abs(offset) > robot.cmp_offset_max + margin),
-                      jnp.sqrt(jnp.sum(offset**2)) > margin)
+                      (jnp.sqrt(jnp.sum(offset**2)) > margin)
+                      | jnp.any(jnp.abs(offset) > robot.cmp_offset_max))
   # No new step during a swing, whatever the contact sensing says (a humanoid's
   # swing foot leaves the ground a few control steps after lift-off is commanded).
   swinging = state.stepping & (obs.t - state.start < params.timing.swing)

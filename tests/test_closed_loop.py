@@ -209,6 +209,53 @@ def test_lateral_push_picks_the_inward_right_step():
   assert x > 0.15 and -0.076 < y < 0.0
 
 
+def _distance_to_hull(point, corners):
+  """Euclidean distance (m) from `point` to the convex hull of `corners` (0 inside)."""
+  from scipy.spatial import ConvexHull, Delaunay
+  if Delaunay(corners).find_simplex(point) >= 0:
+    return 0.0
+  hull = corners[ConvexHull(corners).vertices]
+  best = np.inf
+  for a, b in zip(hull, np.roll(hull, -1, axis=0)):
+    t = np.clip(np.dot(point - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
+    best = min(best, float(np.linalg.norm(point - (a + t * (b - a)))))
+  return best
+
+
+@pytest.mark.parametrize("box", [0.05, 0.01])
+def test_standing_trigger_leaves_no_dcm_it_cannot_hold(box):
+  """Standing, a step starts where the DCM is more than `trigger_margin` (1.5 cm) from the
+  support polygon (the paper's trigger) or outside polygon ⊕ CMP box, which the CMP can
+  no longer hold: against a point-to-hull distance and a Delaunay test of the Minkowski
+  sum. With the 5 cm box it is the paper's trigger alone; with a 1 cm box, under the
+  margin, a DCM outside the box steps too."""
+  from scipy.spatial import Delaunay
+
+  robot = PLANT.robot._replace(cmp_offset_max=jnp.full(2, box, jnp.float32))
+  feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
+  rng = np.random.default_rng(5)
+  xi = jnp.asarray(rng.uniform(-0.15, 0.15, (400, 2)) * [1.0, 1.5], jnp.float32)
+
+  def trigger(xi):
+    obs = types.Observation(jnp.float32(0.0), jnp.concatenate([xi, robot.height[None]]),
+                            jnp.zeros(3), feet, jnp.array([True, True]), jnp.zeros(3))
+    state = controller.init(robot, PARAMS, obs, False, 0, 2)
+    return controller.needs_step(robot, PARAMS, state, obs)
+
+  fired = np.asarray(jax.jit(jax.vmap(trigger))(xi))
+  corners = np.concatenate([np.asarray(robot.foot) + f for f in np.asarray(feet)])
+  square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * box
+  holdable = Delaunay((corners[:, None] + square[None]).reshape(-1, 2))
+  margin = float(PARAMS.trigger_margin)
+  for point, f in zip(np.asarray(xi, float), fired):
+    outside = holdable.find_simplex(point) < 0
+    far = _distance_to_hull(point, corners) > margin
+    if abs(_distance_to_hull(point, corners) - margin) < 1e-4:
+      continue  # on the trigger's edge, float32 decides
+    assert f == (far or outside), point
+  assert 0 < fired.sum() < len(fired)
+
+
 def test_step_choice_takes_a_capturing_plan_first():
   """`captures` against an independent test (the point in the hull of the double support's
   corners each moved by the corners of the CMP box grown by the trigger margin, a

@@ -132,3 +132,27 @@ def test_another_humanoid_runs_through_its_spec(env):
   np.testing.assert_allclose(np.asarray(obs.com), stand.subtree_com[0], atol=1e-5)
   assert np.all(np.asarray(obs.contact))
   assert mirrored.idx.pelvis == env.idx.pelvis and mirrored.mass == env.mass
+
+
+def test_contact_jacobians_match_mujoco_c_at_each_corner(env):
+  """The corners' Jacobians, built from the two foot sites' (jacp − [r]× jacr), against C
+  MuJoCo's `mj_jac` at each corner, on a pose with every joint moved off the stand."""
+  from mujoco import mjx
+
+  from envs.humanoid import wholebody
+  model = env.model
+  data = mujoco.MjData(model)
+  mujoco.mj_resetDataKeyframe(model, data, env.idx.key)
+  data.qpos[7:] += 0.1 * np.sin(np.arange(model.nq - 7))
+  data.qpos[3:7] = [0.98, 0.1, -0.1, 0.1]
+  data.qpos[3:7] /= np.linalg.norm(data.qpos[3:7])
+  mujoco.mj_forward(model, data)
+  with jax.enable_x64(False):
+    corners, jc, _ = jax.jit(lambda m, d: wholebody.contact_jacobians(m, d, env.idx, env.sole))(
+        env.mjx_model, mjx.put_data(model, data))
+  corners, jc = np.asarray(corners), np.asarray(jc).reshape(-1, 3, model.nv)
+  bodies = np.repeat(model.site_bodyid[list(env.idx.foot_sites)], env.sole.shape[1])
+  for c, (point, body) in enumerate(zip(corners, bodies)):
+    jacp = np.zeros((3, model.nv))
+    mujoco.mj_jac(model, data, jacp, None, point.astype(float), int(body))
+    np.testing.assert_allclose(jc[c], jacp, atol=2e-6)

@@ -119,24 +119,18 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   """
   dtype = momentum_rate.dtype
   com = d.subtree_com[0]
-  sites = jnp.asarray(idx.foot_sites)
-  frames = d.site_xmat[sites].reshape(2, 3, 3)
-  corners = (d.site_xpos[sites][:, None] + jnp.einsum("kij,kpj->kpi", frames,
-                                                       jnp.asarray(sole, dtype))).reshape(-1, 3)
+  corners, Jc, (jacp, jacr) = contact_jacobians(m, d, idx, sole)
   in_contact = jnp.repeat(active, sole.shape[1])
   force, moment = wrench(m, d, idx, momentum_rate, mass, cop, gains)
   dist = contact.distribute(force, moment, corners, com, in_contact, gains.friction,
                             gains.regularisation, gains.moment_lever)
   f = dist.forces
-  bodies = jnp.repeat(jnp.asarray(m.site_bodyid)[sites], sole.shape[1])
-  jac = jax.vmap(lambda p, b: mjx_adapter.jac(m, d, p, b)[0])(corners, bodies)  # (C, nv, 3)
-  Jc = jnp.swapaxes(jac, 1, 2).reshape(-1, m.nv)                            # (3C, nv)
   M, h = mjx_adapter.full_m(m, d), d.qfrc_bias
   contact_force = Jc.T @ f.reshape(-1)
   # Equalities: the floating base's dynamics (per unit mass), then each foot's 6-D task.
   rows, targets = [M[:6] / mass], [(contact_force[:6] - h[:6]) / mass]
   for k in range(2):
-    A, b = _foot_task(m, d, idx, k, active[k], swing,
+    A, b = _foot_task(m, d, idx, k, jacp[k], jacr[k], active[k], swing,
                       jnp.zeros((), dtype) if held_yaw is None else held_yaw[k])
     rows.append(A)
     targets.append(b)
@@ -174,13 +168,40 @@ def heading(R):
   return jnp.arctan2(R[1, 0], R[0, 0])
 
 
-def _foot_task(m, d, idx, k, down, swing, held_yaw):
-  """(6, nv) rows and (6,) targets of foot k's sole frame: held if `down` (its yaw at
-  `held_yaw`, rad), else on `swing`."""
+def contact_jacobians(m: mjx.Model, d: mjx.Data, idx, sole):
+  """The feet's contact points and their Jacobians.
+
+  Returns (corners (C, 3) m, world frame, for C = 2P, right foot first; their
+  translational Jacobians (3C, nv), three rows a corner; each foot site's
+  (jacp, jacr), each (2, nv, 3)). A corner at arm r from its foot site moves at
+  v + ω × r, so its Jacobian is jacpᵀ − [r]× jacrᵀ: two Jacobians a foot, not one a
+  corner. sole: (2, P, 3) the corners in each foot site's frame, m.
+  """
+  sites = jnp.asarray(idx.foot_sites)
+  frames = d.site_xmat[sites].reshape(2, 3, 3)
+  arms = jnp.einsum("kij,kpj->kpi", frames, jnp.asarray(sole, frames.dtype))  # (2, P, 3)
+  corners = (d.site_xpos[sites][:, None] + arms).reshape(-1, 3)
+  jacp, jacr = jax.vmap(lambda p, b: mjx_adapter.jac(m, d, p, b))(
+      d.site_xpos[sites], jnp.asarray(m.site_bodyid)[sites])
+  Jc = (jnp.swapaxes(jacp, 1, 2)[:, None]
+        - jnp.einsum("kpij,kjn->kpin", _skew(arms), jnp.swapaxes(jacr, 1, 2)))  # (2, P, 3, nv)
+  return corners, Jc.reshape(-1, m.nv), (jacp, jacr)
+
+
+def _skew(r):
+  """[r]×, (..., 3, 3), for r (..., 3)."""
+  x, y, z = r[..., 0], r[..., 1], r[..., 2]
+  o = jnp.zeros_like(x)
+  return jnp.stack([jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1),
+                    jnp.stack([-y, x, o], -1)], -2)
+
+
+def _foot_task(m, d, idx, k, jacp, jacr, down, swing, held_yaw):
+  """(6, nv) rows and (6,) targets of foot k's sole frame, its site's Jacobians (jacp,
+  jacr) each (nv, 3): held if `down` (its yaw at `held_yaw`, rad), else on `swing`."""
   site = idx.foot_sites[k]
   body = jnp.asarray(m.site_bodyid)[site]
   p = d.site_xpos[site]
-  jacp, jacr = mjx_adapter.jac(m, d, p, body)
   jdp, jdr = mjx_adapter.jac_dot(m, d, p, body)
   v, spin = jacp.T @ d.qvel, jacr.T @ d.qvel
   drift = jnp.concatenate([jdp.T @ d.qvel, jdr.T @ d.qvel])
