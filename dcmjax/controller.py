@@ -172,11 +172,12 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   Standing, the trigger is the paper's: the DCM more than `trigger_margin`
   outside the support polygon; and, where the CMP box is smaller than that
   margin, the DCM outside polygon ⊕ CMP box, where the CMP can no longer hold
-  it (ours; with the paper's 5 cm box the first test always fires first). After a step the plan itself may leave the
-  DCM outside the polygon, within the CMP box (the footstep rule puts r_cmp,f
-  beside the new foot), so there it is the DCM more than `trigger_margin`
-  outside polygon ⊕ CMP box: the DCM's offset from its projection on the
-  polygon exceeds cmp_offset_max + margin on an axis.
+  it (ours; with the paper's 5 cm box the first test always fires first).
+  After a step the plan itself may leave the DCM outside the polygon, within
+  the CMP box (the footstep rule puts r_cmp,f beside the new foot), so there it
+  is the DCM more than `trigger_margin` outside polygon ⊕ CMP box: the DCM's
+  offset from its projection on the polygon exceeds cmp_offset_max + margin on
+  an axis.
   """
   xi = dcm.dcm(obs.com, obs.com_vel, observed_omega(obs)[0])[:2]
   support = support_polygon(robot.foot, obs.feet, obs.contact)
