@@ -6,9 +6,10 @@ hit its pelvis, once with the DOB and once without (k_d = 0); writes
 `dob.png` (the DOB estimate against the applied force) and `dcm.png` (DCM
 setpoint and estimate, and the VRP, in x and y).
 
-Both runs are the closed loop (`dcmjax.rollout`) with the step trigger off
-(`trigger_margin` 1 km): the PI law with the DOB and the whole-body
-controller, standing.
+Both runs are the closed loop (`dcmjax.rollout`) with the paper's step trigger
+off (`trigger_margin` 1 km): the PI law with the DOB and the whole-body
+controller, standing. Only a DCM that left what the CMP can hold would still
+start a step (`controller.needs_step`).
 
 summary.json, per run:
   recovered: bool, standing at the end (no fall, and the CoM back within 2 cm
@@ -70,7 +71,7 @@ def _summary(outcome, series, dt):
   }
 
 
-STANDING_TRIGGER = 1e3  # m: a trigger margin no DCM reaches, so the robot never steps
+STANDING_TRIGGER = 1e3  # m: a trigger margin no DCM reaches: it steps only where the CMP can't hold
 
 
 def run_dob(out_dir: str, gains: str | None = None) -> dict:

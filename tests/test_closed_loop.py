@@ -125,11 +125,13 @@ def test_ldot_noise_has_the_configured_std():
 
 @pytest.fixture(scope="module")
 def push_sweep():
-  """One compiled rollout of 8 pushes along +x with steps turned off (a huge margin)."""
+  """One compiled rollout of 7 pushes along +x with the paper's trigger off (a huge margin):
+  a step starts only where the DCM leaves what the CMP can hold."""
   bound = capture_free_bound()
   magnitudes = np.concatenate([bound * np.array([0.5, 0.8, 1.02, 1.2, 1.5]), [0.0, 30.0]])
-  no_steps = PARAMS._replace(trigger_margin=jnp.float32(10.0))
-  out, rec = rollout.rollout(PLANT, no_steps, pushes(magnitudes, np.zeros(7)), 4.0, record=True)
+  no_trigger = PARAMS._replace(trigger_margin=jnp.float32(10.0))
+  out, rec = rollout.rollout(PLANT, no_trigger, pushes(magnitudes, np.zeros(7)), 4.0,
+                             record=True)
   return magnitudes, bound, out, rec
 
 
@@ -140,14 +142,17 @@ def capture_free_bound():
   return mass * omega**2 * 0.15 / (1.0 - np.exp(-omega * 0.25))
 
 
-def test_pushes_without_steps_follow_the_analytic_bound(push_sweep):
-  magnitudes, bound, out, _ = push_sweep
-  recovered = np.asarray(out.recovered)
-  # The bound is for a CMP at its limit from the push's onset: the PI law and
-  # the DOB take tens of ms to get there, so they hold less, never more.
-  np.testing.assert_array_equal(recovered[:2], True)
-  np.testing.assert_array_equal(recovered[2:5], False)
-  assert np.all(np.asarray(out.steps) == 0)
+def test_pushes_above_the_analytic_bound_need_a_step(push_sweep):
+  """Under the bound the CMP holds the push without a step; above it (the bound is for a
+  CMP at its limit from the push's onset, and the PI law and the DOB take tens of ms to
+  get there, so they hold less, never more) the DCM leaves polygon ⊕ CMP box and a step
+  starts, though the paper's trigger is off."""
+  _, _, out, _ = push_sweep
+  steps = np.asarray(out.steps)
+  np.testing.assert_array_equal(np.asarray(out.recovered)[:2], True)
+  np.testing.assert_array_equal(steps[:2], 0)
+  assert np.all(steps[2:5] >= 1)
+  np.testing.assert_array_equal(steps[5:], 0)
 
 
 def test_quiet_standing_stays_put_and_the_dob_sees_the_push(push_sweep):
