@@ -253,11 +253,10 @@ def test_standing_trigger_leaves_no_dcm_it_cannot_hold(box):
   holdable = Delaunay((corners[:, None] + square[None]).reshape(-1, 2))
   margin = float(PARAMS.trigger_margin)
   for point, f in zip(np.asarray(xi, float), fired):
-    outside = holdable.find_simplex(point) < 0
-    far = _distance_to_hull(point, corners) > margin
-    if abs(_distance_to_hull(point, corners) - margin) < 1e-4:
+    distance = _distance_to_hull(point, corners)
+    if abs(distance - margin) < 1e-4:
       continue  # on the trigger's edge, float32 decides
-    assert f == (far or outside), point
+    assert f == (distance > margin or holdable.find_simplex(point) < 0), point
   assert 0 < fired.sum() < len(fired)
 
 
