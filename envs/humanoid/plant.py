@@ -135,7 +135,7 @@ class HumanoidPlant:
     held_yaw = jnp.where(active & ~data.held, self._feet_yaw(data.physics), data.held_yaw)
     tau, realised, cop, _ = wholebody.torques(
         env.mjx_model, data.physics.data, env.idx, env.sole, rate, command.cop, env.mass,
-        jnp.asarray(env.stand_qpos, obs.com.dtype), active, self.gains, swing, held_yaw)
+        jnp.asarray(env.stand_qpos, obs.com.dtype), active, held_yaw, self.gains, swing)
     physics = env.step(data.physics, tau)
     cmp = obs.com[:2] - realised[:2] / (env.mass * omega**2)
     return self._state(physics, Metrics(cop, cmp, physics.force, realised), lift, lift_time,

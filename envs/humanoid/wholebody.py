@@ -99,7 +99,7 @@ def wrench(m: mjx.Model, d: mjx.Data, idx, momentum_rate, mass, cop, gains: Whol
 
 
 def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stand_qpos, active,
-            gains: WholeBodyGains, swing=None, held_yaw=None):
+            held_yaw, gains: WholeBodyGains, swing=None):
   """Joint torques (J,) that realise `momentum_rate` (3,) N, with the resultant at `cop` (2,) m,
   the feet `active` (2,) down.
 
@@ -115,7 +115,8 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   Args:
     idx: `envs.humanoid.env.Indices`; sole: (2, P, 3) the points of each foot (right,
       left) where the contact forces act, in its foot site's frame, m (`HumanoidEnv.sole`);
-    stand_qpos: (nq,) the posture's target.
+    stand_qpos: (nq,) the posture's target; held_yaw: (2,) rad, the yaw each foot
+      that is `active` is held at (where it was put down).
   """
   dtype = momentum_rate.dtype
   com = d.subtree_com[0]
@@ -130,8 +131,7 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   # Equalities: the floating base's dynamics (per unit mass), then each foot's 6-D task.
   rows, targets = [M[:6] / mass], [(contact_force[:6] - h[:6]) / mass]
   for k in range(2):
-    A, b = _foot_task(m, d, idx, k, jacp[k], jacr[k], active[k], swing,
-                      jnp.zeros((), dtype) if held_yaw is None else held_yaw[k])
+    A, b = _foot_task(m, d, idx, k, jacp[k], jacr[k], active[k], swing, held_yaw[k])
     rows.append(A)
     targets.append(b)
   E, e = jnp.concatenate(rows), jnp.concatenate(targets)
