@@ -44,6 +44,8 @@ class SimulateConfig(ControllerConfig):
                               #   reduced-order model, the model's 0.008 on the humanoid)
   ldot_noise: float | None = None  # N, std of the l̇ measurement noise (ours); None: the
                                    #   plant's (none)
+  cmp_offset_max: tuple[float, float] | None = None  # m, the CMP box per axis (|CMP − CoP|);
+                                                     #   None: the plant's
   seed: int = 0               # PRNG seed of the noise (ours)
   stance_width: float = 0.152  # m, distance between the foot centres
 
@@ -115,6 +117,8 @@ def build(config: SimulateConfig):
     options["dt"] = _number("dt", config.dt, positive=True)
   if config.ldot_noise is not None:
     options["ldot_noise"] = _number("ldot_noise", config.ldot_noise, nonnegative=True)
+  if config.cmp_offset_max is not None:
+    options["cmp_offset_max"] = config.cmp_offset_max  # the plant checks it
   known = envs.default_config(config.model) if config.model in envs.NAMES else {}
   for key in options:
     if config.model in envs.NAMES and key not in known:

@@ -169,6 +169,7 @@ def test_bad_input_is_a_clear_error(argv, message, tmp_path):
     ({"Q": [1, 2, 3]}, "Q"),
     ({"push": [[1, 0, 0, 1]]}, "unknown config key"),
     ({"trigger_margin": -0.1}, "trigger_margin"),
+    ({"cmp_offset_max": [0.01, -0.01]}, "cmp_offset_max"),
 ])
 def test_bad_config_file_is_a_clear_error(values, message, tmp_path):
   path = tmp_path / "c.json"
@@ -180,7 +181,7 @@ def test_bad_config_file_is_a_clear_error(values, message, tmp_path):
 def test_config_file_sets_pushes_and_flags_win(tmp_path, monkeypatch):
   path = tmp_path / "c.json"
   path.write_text(json.dumps({"pushes": [[50, 180, 0.2, 0.1]], "horizon": 9.0, "Q": [0.01, 0.01],
-                              "ldot_noise": 2.0}))
+                              "ldot_noise": 2.0, "cmp_offset_max": [0.01, 0.02]}))
   seen = []
   monkeypatch.setattr(simulate, "run", lambda config, out, video: seen.append((config, out)))
   _main(["simulate", "--config", str(path), "--horizon", "1.0", "--out", "somewhere"])
@@ -193,6 +194,7 @@ def test_config_file_sets_pushes_and_flags_win(tmp_path, monkeypatch):
   np.testing.assert_allclose(np.asarray(scenario.push.direction), [np.pi, 0.0, 0.0, 0.0])
   np.testing.assert_allclose(np.asarray(scenario.push.magnitude), [50.0, 0.0, 0.0, 0.0])
   np.testing.assert_allclose(np.asarray(plant.ldot_noise), [2.0, 2.0, 2.0])
+  np.testing.assert_allclose(np.asarray(plant.robot.cmp_offset_max), [0.01, 0.02])
 
 
 def test_gains_file_reaches_the_controller(paper_run, tmp_path):
