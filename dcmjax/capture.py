@@ -16,10 +16,10 @@ The .npz schema (a contract):
     when swept (more than one value);
   recovered: bool, one axis per swept variable in that order;
   reason (int, index into reason_names), fall_time, time_to_rest,
-    peak_dcm_error, steps, step_foot (…, S), step_pos (…, S, 2), step_time
-    (…, S): the full `rollout.Outcome`;
-  analytic_offset (n_dir,): the 1-step bound (dcm space; the 0-step bound
-    is analytic_zero_step); push space: analytic_zero_step_magnitude, the
+    peak_dcm_error, steps, step_foot (…, S), step_pos (…, S, 2), step_lift
+    (…, S), step_time (…, S): the full `rollout.Outcome`;
+  analytic_offset (n_dir,): the 1-step bound (dcm space; at the shortest swing
+    a step may take, `swing_min`; the 0-step bound is analytic_zero_step); push space: analytic_zero_step_magnitude, the
     largest push held without a step (N);
   config: JSON, everything needed to rerun (`CaptureConfig`).
 
@@ -434,7 +434,9 @@ def analytic(config: CaptureConfig, directions):
   if config.space == "dcm":
     d0, d1 = capturability.capture_bounds(directions, corners, config.stance,
                                           config.cmp_offset_max, config.step_min,
-                                          config.step_max, config.omega, config.swing)
+                                          config.step_max, config.omega,
+                                          config.swing if config.swing_min is None
+                                          else config.swing_min)
     return {"analytic_offset": d1, "analytic_zero_step": d0}
   # Push space, no step. A push F along u for τ, from rest at o (the feet's mean), gives
   # ξ(τ) − o = (e^{ωτ} − 1)(F u/(mω²) − (r̄ − o)), r̄ in H = double-support polygon ⊕ B

@@ -51,6 +51,8 @@ class ControllerConfig:
   swing: float = _plain(_PAPER.timing.swing)                  # s
   double_support: float = _plain(_PAPER.timing.double_support)  # s
   final_double_support: float = _plain(_PAPER.timing.final_double_support)  # s
+  swing_min: float | None = None  # s, the shortest swing a step may take (ours;
+                                  #   `controller.begin_step`); None: swing, the paper's timing
   preview: float = _plain(_PAPER.preview)            # share of the DOB estimate the QP previews
   plan_margin: float = _plain(_PAPER.plan_margin)    # m, CMP box headroom left by the QP
   replan_until: float = _plain(_PAPER.replan_until)  # s of a swing left when replanning stops
@@ -96,6 +98,7 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
         step_max=f(config.step_max), trigger_margin=f(config.trigger_margin),
         timing=trajectory.StepTiming(f(config.swing), f(config.double_support),
                                      f(config.final_double_support)),
+        swing_min=f(config.swing if config.swing_min is None else config.swing_min),
         preview=f(config.preview), plan_margin=f(config.plan_margin),
         replan_until=f(config.replan_until),
         capture_first=f(float(config.step_choice == "capture")))

@@ -50,6 +50,8 @@ class ControllerParams(NamedTuple):
   step_max: jax.Array        # (2,)
   trigger_margin: jax.Array  # () m
   timing: trajectory.StepTiming  # swing, double support, final double support, s
+  swing_min: jax.Array       # () s: the shortest swing a step may take (ours; `begin_step`);
+                             #   = timing.swing, the default: the paper's fixed swing
   preview: jax.Array         # () share of the DOB's disturbance estimate the QP assumes lasts
                              #   the swing: ξ0 + preview·l̇_d/(mω²) (0: the paper's QP)
   plan_margin: jax.Array     # () m: the QP plans with the CMP box shrunk by this, leaving
@@ -71,7 +73,7 @@ def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
       gains=tracking.paper_pi_gains(dtype), dob=tracking.paper_dob_params(dtype),
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
-      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), preview=f(0.0),
+      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_min=f(0.5), preview=f(0.0),
       plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
@@ -91,6 +93,9 @@ def check_params(params: ControllerParams):
     raise ValueError("step_min: y must be > 0 (the left foot steps left of the right one)")
   if np.any(np.asarray(params.timing) <= 0):
     raise ValueError("timing: phase durations must be > 0")
+  if not 0 < np.asarray(params.swing_min) <= np.asarray(params.timing.swing):
+    raise ValueError(f"swing_min: must be > 0 and ≤ swing ({np.asarray(params.timing.swing)} "
+                     f"s), got {np.asarray(params.swing_min)}")
   if np.asarray(params.trigger_margin) < 0:
     raise ValueError("trigger_margin: must be ≥ 0")
   for name in ("preview", "plan_margin", "replan_until"):
@@ -100,11 +105,15 @@ def check_params(params: ControllerParams):
     raise ValueError(f"capture_first: must be 0 or 1, got {np.asarray(params.capture_first)}")
 
 
+SWING_CANDIDATES = 3  # swing times a step chooses from (`swing_times`)
+
+
 class ControllerState(NamedTuple):
   tracker: tracking.TrackerState
   stepping: jax.Array   # () bool: following a step trajectory
   stance: jax.Array     # () int32, the current step's stance foot
   start: jax.Array      # () s, the current step's start (lift-off)
+  swing: jax.Array      # () s, its swing time (`swing_times`)
   traj: trajectory.Trajectory
   footstep: jax.Array   # (2,) the current step's landing point, m
   steps: jax.Array      # () int32, steps started
@@ -114,6 +123,7 @@ class ControllerState(NamedTuple):
   over_limit: jax.Array  # () bool: a step was needed after max_steps
   step_foot: jax.Array  # (S,) int32 swing foot of step k (−1: none); S = max_steps
   step_pos: jax.Array   # (S, 2) its landing point, m
+  step_lift: jax.Array  # (S,) its lift-off time, s
   step_time: jax.Array  # (S,) its heel-strike time, s
   xi_ref: jax.Array     # (3,) the last DCM reference, m
 
@@ -134,11 +144,11 @@ def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, sta
                                     robot.height, params.timing)
   no = jnp.asarray(False)
   return ControllerState(
-      tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype), traj,
-      jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32), jnp.asarray(step_now),
-      jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
+      tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype),
+      params.timing.swing, traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
+      jnp.asarray(step_now), jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
       jnp.full((max_steps,), -1, jnp.int32), jnp.zeros((max_steps, 2), dtype),
-      jnp.zeros((max_steps,), dtype), obs.com)
+      jnp.zeros((max_steps,), dtype), jnp.zeros((max_steps,), dtype), obs.com)
 
 
 def problems(robot: Robot, params: ControllerParams, state: ControllerState,
@@ -175,85 +185,116 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   it (ours; with the paper's 5 cm box the first test always fires first).
   After a step the plan itself may leave the DCM outside the polygon, within
   the CMP box (the footstep rule puts r_cmp,f beside the new foot), so there it
-  is the DCM more than `trigger_margin` outside polygon ⊕ CMP box: the DCM's
-  offset from its projection on the polygon exceeds cmp_offset_max + margin on
-  an axis.
+  is the DCM outside the polygon grown by the CMP box and the margin on each
+  axis (`polygon.box_distance`).
   """
   xi = dcm.dcm(obs.com, obs.com_vel, observed_omega(obs)[0])[:2]
   support = support_polygon(robot.foot, obs.feet, obs.contact)
-  offset = xi - polygon.project(xi, support)
   margin = params.trigger_margin
-  outside = jnp.where(state.stepping, jnp.any(jnp.abs(offset) > robot.cmp_offset_max + margin),
-                      (jnp.sqrt(jnp.sum(offset**2)) > margin)
-                      | jnp.any(jnp.abs(offset) > robot.cmp_offset_max))
+  outside = jnp.where(state.stepping,
+                      polygon.box_distance(xi, support, robot.cmp_offset_max + margin) > 0,
+                      (polygon.signed_distance(xi, support) > margin)
+                      | (polygon.box_distance(xi, support, robot.cmp_offset_max) > 0))
   # No new step during a swing, whatever the contact sensing says (a humanoid's
   # swing foot leaves the ground a few control steps after lift-off is commanded).
-  swinging = state.stepping & (obs.t - state.start < params.timing.swing)
+  swinging = state.stepping & (obs.t - state.start < state.swing)
   return state.pending | (obs.contact[0] & obs.contact[1] & outside & ~swinging)
 
 
-def captures(robot: Robot, params: ControllerParams, plan: step.StepPlan, stance_pos,
-             stance):
-  """() bool: after heel strike the DCM of `plan` (ξ_f) needs no further step: it lies
-  within the double support of the stance foot (at `stance_pos`, foot `stance`) and the
-  footstep, grown by the CMP box and the trigger margin (what `needs_step` asks of a
-  DCM after a step)."""
+def captures(robot: Robot, plan: step.StepPlan, stance_pos, stance, margin):
+  """() bool: after heel strike the DCM of `plan` (ξ_f) lies within the double support of
+  the stance foot (at `stance_pos`, foot `stance`) and the footstep, grown by the CMP box
+  and `margin` (m, ≥ −box) on each axis. With the trigger margin: where it needs no
+  further step (what `needs_step` asks of a DCM after a step); with margin −box: inside
+  the double support itself."""
   feet = jnp.where((jnp.arange(2) == stance)[:, None], stance_pos, plan.footstep)
   support = support_polygon(robot.foot, feet, jnp.array([True, True]))
-  offset = plan.xi_f - polygon.project(plan.xi_f, support)
-  return jnp.all(jnp.abs(offset) <= robot.cmp_offset_max + params.trigger_margin)
+  return polygon.box_distance(plan.xi_f, support, robot.cmp_offset_max + margin) <= 0
+
+
+def swing_times(params: ControllerParams):
+  """(SWING_CANDIDATES,) s: the swing times a step may take, from `swing_min` to
+  `timing.swing`, evenly spaced (all the paper's where swing_min = swing)."""
+  k = jnp.arange(SWING_CANDIDATES, dtype=params.swing_min.dtype) / (SWING_CANDIDATES - 1)
+  return params.swing_min + (params.timing.swing - params.swing_min) * k
 
 
 def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
                obs: Observation) -> ControllerState:
-  """Starts a step: both QPs (either foot as stance), a converged plan, its trajectory.
+  """Starts a step: the QPs (either foot as stance, each swing time), a converged plan,
+  its trajectory.
 
-  The choice (`capture_first` 1, the default): of the converged plans, those
-  that capture the DCM (`captures`), else all of them; of those the cheaper.
-  A plan that leaves the DCM to a further step is taken only where neither
-  captures; the bounds keep a footstep from crossing the stance foot
-  (`step_min` y > 0). With `capture_first` 0 it is the cheaper converged
-  plan, the paper's rule.
+  The swing time (ours; `swing_times`): the longest for which a converged plan
+  leaves the DCM inside the new double support, where the CoP alone holds it and
+  the CMP box is left in reserve (`captures` with margin −box), even if the
+  disturbance the DOB estimates now lasts the whole swing, which moves ξ_f by
+  (e^{ωT} − 1)·l̇_d/(mω²); where none does, the shortest, whose plans may use
+  the box. (A plan at the edge of a swing time's capture region, held by the
+  box, fails under small tracking errors.) With `swing_min` = swing (the
+  default) it is the paper's fixed swing.
+
+  The foot, among that swing time's plans (`capture_first` 1, the default):
+  of the converged plans, those that capture the DCM (`captures` with the
+  trigger margin), else all of them; of those the cheaper. A plan that leaves the DCM to a further step is taken
+  only where neither captures; the bounds keep a footstep from crossing the
+  stance foot (`step_min` y > 0). With `capture_first` 0 it is the cheaper
+  converged plan, the paper's rule.
 
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
   """
-  plans = jax.vmap(step.solve)(problems(robot, params, state, obs))
+  swings = swing_times(params)
+  # 2K QPs, k-major: plan i has swing time times[i] and stance foot stance_of[i].
+  times = jnp.repeat(swings, 2)
+  stance_of = jnp.tile(jnp.arange(2), swings.shape[0])
+  grid = jax.tree.map(lambda x: x[stance_of], problems(robot, params, state, obs))
+  plans = jax.vmap(step.solve)(grid._replace(swing_time=times))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
-      (state.forced < 0) | (jnp.arange(2) == state.forced))
-  captured = jax.vmap(captures, (None, None, 0, 0, 0))(robot, params, plans, obs.feet,
-                                                       jnp.arange(2))
+      (state.forced < 0) | (stance_of == state.forced))
+  capture = jax.vmap(captures, (None, 0, 0, 0, None))
+  omega, _ = observed_omega(obs)
+  drift = tracking.dob_estimate(params.dob, state.tracker.dob)[:2] / (robot.mass * omega**2)
+  lasting = plans._replace(xi_f=plans.xi_f + (jnp.exp(omega * times) - 1.0)[:, None] * drift)
+  robust = allowed & capture(robot, lasting, obs.feet[stance_of], stance_of,
+                             -robot.cmp_offset_max)
+  swing = jnp.where(jnp.any(robust), jnp.max(jnp.where(robust, times, -jnp.inf)),
+                    jnp.min(jnp.where(allowed, times, jnp.inf)))
+  allowed = allowed & (times == swing)
+  captured = capture(robot, plans, obs.feet[stance_of], stance_of, params.trigger_margin)
   preferred = allowed & (captured | (params.capture_first < 0.5))
   pool = jnp.where(jnp.any(preferred), preferred, allowed)
   # Ties (within 1e-4 of the cost: a push straight ahead) go to the right foot as
   # stance, the left foot stepping, as in the paper's examples.
-  stance = jnp.argmin(jnp.where(pool, plans.cost * jnp.array([1.0, 1.0 + 1e-4]),
-                                jnp.inf)).astype(jnp.int32)
+  chosen = jnp.argmin(jnp.where(pool, plans.cost * jnp.where(stance_of == 0, 1.0, 1.0 + 1e-4),
+                                jnp.inf))
+  stance = stance_of[chosen].astype(jnp.int32)
   feasible = jnp.any(allowed)
   max_steps = state.step_foot.shape[0]
   start = feasible & (state.steps < max_steps)
-  plan = jax.tree.map(lambda x: x[stance], plans)
-  omega, _ = observed_omega(obs)
+  plan = jax.tree.map(lambda x: x[chosen], plans)
+  swing = times[chosen]
   xi = dcm.dcm(obs.com, obs.com_vel, omega)
   traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[stance],
-                                    robot.height, params.timing)
+                                    robot.height, params.timing._replace(swing=swing))
   log = (jnp.arange(max_steps) == state.steps) & start
   pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(start, a, b), new, old)
   return state._replace(
       stepping=state.stepping | start, stance=pick(stance, state.stance),
-      start=pick(obs.t, state.start), traj=pick(traj, state.traj),
+      start=pick(obs.t, state.start), swing=pick(swing, state.swing),
+      traj=pick(traj, state.traj),
       footstep=pick(plan.footstep, state.footstep), steps=state.steps + start.astype(jnp.int32),
       pending=jnp.asarray(False), forced=jnp.asarray(-1, jnp.int32),
       no_plan=state.no_plan | ~feasible,
       over_limit=state.over_limit | (feasible & (state.steps >= max_steps)),
       step_foot=jnp.where(log, 1 - stance, state.step_foot),
       step_pos=jnp.where(log[:, None], plan.footstep, state.step_pos),
-      step_time=jnp.where(log, obs.t + params.timing.swing, state.step_time))
+      step_lift=jnp.where(log, obs.t, state.step_lift),
+      step_time=jnp.where(log, obs.t + swing, state.step_time))
 
 
 def needs_replan(params: ControllerParams, state: ControllerState, obs: Observation):
   """() bool: a swing with more than `replan_until` of it left."""
-  left = params.timing.swing - (obs.t - state.start)
+  left = state.swing - (obs.t - state.start)
   return state.stepping & (left > params.replan_until) & (obs.t > state.start)
 
 
@@ -273,7 +314,7 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
   `replan_until` (default 0.25 s) stops replanning before then.
   """
   elapsed = obs.t - state.start
-  left = params.timing.swing - elapsed
+  left = state.swing - elapsed
   problem = jax.tree.map(lambda x: x[state.stance], problems(robot, params, state, obs))
   plan = step.solve(problem._replace(swing_time=left))
   omega, _ = observed_omega(obs)
@@ -304,7 +345,7 @@ def finish(robot: Robot, params: ControllerParams, state: ControllerState,
   ref = tracking.DCMRef(xi_ref, xi_dot_ref, omega, omega_dot)
   out, tracker = tracking.track(params.gains, params.dob, state.tracker, obs.com, obs.com_vel,
                                 ref, robot.mass, obs.ldot, robot.dt)
-  swinging = state.stepping & (tau < params.timing.swing)
+  swinging = state.stepping & (tau < state.swing)
   contact = jnp.where(swinging, jnp.arange(2) == state.stance, True)
   # Command what the plant can realise. The observer's l̇_a is what the plant
   # reports it realised (`feedback`): compared with an unrealisable command, a
@@ -314,7 +355,7 @@ def finish(robot: Robot, params: ControllerParams, state: ControllerState,
   support = support_polygon(robot.foot, feet, contact)
   cop, cmp = apply_limits(out.vrp[:2], out.vrp[:2], support, robot.cmp_offset_max)
   command = Command(cop=cop, cmp=cmp, vrp_z=out.vrp[2], contact=contact,
-                    footstep=state.footstep, touchdown=state.start + params.timing.swing)
+                    footstep=state.footstep, touchdown=state.start + state.swing)
   return state._replace(tracker=tracker, xi_ref=xi_ref), command
 
 

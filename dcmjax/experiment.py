@@ -188,7 +188,7 @@ def run_step(name: str, out_dir: str, video: str | None = None,
   t = series["t"]
   steps = []
   swinging = np.zeros(series["contact"].shape, bool)
-  for _, foot, position, lift, strike in simulate.steps_taken(outcome, config.swing):
+  for _, foot, position, lift, strike in simulate.steps_taken(outcome):
     swinging[(t >= lift) & (t < strike), ("right", "left").index(foot)] = True
     before = max(int(np.searchsorted(t, lift)) - 1, 0)  # the last row before lift-off
     steps.append({"foot": foot, "position": position.tolist(),

@@ -71,6 +71,7 @@ class Outcome(NamedTuple):
   steps: jax.Array         # () int32
   step_foot: jax.Array     # (S,) int32 swing foot (0 right, 1 left, −1 none)
   step_pos: jax.Array      # (S, 2) landing point, m
+  step_lift: jax.Array     # (S,) lift-off time, s
   step_time: jax.Array     # (S,) heel-strike time, s
 
 
@@ -227,4 +228,4 @@ def outcome(state: LoopState) -> Outcome:
       recovered=at_rest, reason=jnp.where(mon.fell | at_rest, mon.reason, NOT_AT_REST),
       fall_time=mon.fall_time, time_to_rest=jnp.where(at_rest, mon.rest_since, jnp.inf),
       peak_dcm_error=mon.peak_error, steps=ctrl.steps, step_foot=ctrl.step_foot,
-      step_pos=ctrl.step_pos, step_time=ctrl.step_time)
+      step_pos=ctrl.step_pos, step_lift=ctrl.step_lift, step_time=ctrl.step_time)

@@ -114,6 +114,30 @@ def edge_distance(point, corners):
   return beyond
 
 
+def box_distance(point, corners, half):
+  """max over the faces of P ⊕ B of the distance beyond each, m: ≤ 0 exactly when `point`
+  lies in the polygon P grown by the box B = [−half, half] (per axis), the points within
+  `half` of some point of P on each axis (a DCM the CMP box around a CoP in P can hold).
+
+  The faces of P ⊕ B are P's edges, each moved out by B's support |n|·half along its
+  outward normal n, and B's four. Outside, like `edge_distance`, a lower bound on the
+  distance.
+
+  Args:
+    point: (2,) m.
+    corners: (N, 2) counter-clockwise convex polygon (repeats allowed), m.
+    half: (2,) the box's half-widths, ≥ 0, m.
+  """
+  beyond = jnp.max(jnp.maximum(jnp.min(corners, 0) - half - point,
+                               point - jnp.max(corners, 0) - half))
+  for start, edge, len2 in _each_edge(corners):
+    normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1) / jnp.where(
+        len2 > 0, jnp.sqrt(len2), 1.0)[..., None]
+    out = _dot(normal, point - start) - _dot(jnp.abs(normal), half)
+    beyond = jnp.maximum(beyond, jnp.where(len2 > 0, out, -jnp.inf))
+  return beyond
+
+
 def cop_weights(point, corners):
   """Weights β ≥ 0, Σβ = 1 with Σ β_i q_i = point, for a point in the polygon (Eq. 13).
 

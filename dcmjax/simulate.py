@@ -170,7 +170,7 @@ def _finite_or_none(x):
   return [_finite_or_none(v) for v in x]
 
 
-def steps_taken(outcome, swing):
+def steps_taken(outcome):
   """[(k, swing foot name, landing (2,), lift-off s, heel strike s)] of the steps taken."""
   names = ("right", "left")
   out = []
@@ -178,8 +178,8 @@ def steps_taken(outcome, swing):
     foot = int(outcome["step_foot"][k])
     if foot < 0:
       continue
-    strike = float(outcome["step_time"][k])
-    out.append((k, names[foot], np.asarray(outcome["step_pos"][k], float), strike - swing, strike))
+    out.append((k, names[foot], np.asarray(outcome["step_pos"][k], float),
+                float(outcome["step_lift"][k]), float(outcome["step_time"][k])))
   return out
 
 
@@ -194,7 +194,7 @@ def summary(config, outcome, series, reasons) -> str:
   text.append("recovered" if bool(outcome["recovered"]) else f"NOT recovered ({reason})")
   if math.isfinite(float(outcome["fall_time"])):
     text[-1] += f" at t = {float(outcome['fall_time']):.3f} s"
-  steps = steps_taken(outcome, float(config.swing))
+  steps = steps_taken(outcome)
   fall = float(outcome["fall_time"])
   if steps:
     text.append(f"after {len(steps)} step(s): " + "; ".join(
@@ -236,7 +236,7 @@ def run(config: SimulateConfig, out_dir: str | None, video: str | None = None):
     result["reason_name"] = rollout.REASONS[int(outcome["reason"])]
     result["steps_taken"] = [
         {"foot": foot, "position": p.tolist(), "lift_off": lift, "heel_strike": strike}
-        for _, foot, p, lift, strike in steps_taken(outcome, float(config.swing))]
+        for _, foot, p, lift, strike in steps_taken(outcome)]
     data = {"config": saved_config, "omega": float(robot.omega), "outcome": result,
             "series": {k: _finite_or_none(v) for k, v in series.items()}}
     with open(os.path.join(out_dir, "simulate.json"), "w") as f:
@@ -276,7 +276,7 @@ def _events(ax, config, outcome):
   fall = float(outcome["fall_time"])
   labels = {"trigger / lift-off", "heel strike", "push"}
   label = lambda name: (labels.discard(name) or name) if name in labels else None
-  for _, _, _, lift, strike in steps_taken(outcome, float(config.swing)):
+  for _, _, _, lift, strike in steps_taken(outcome):
     if lift < fall:
       ax.axvline(lift, color="tab:red", lw=0.8, ls=":", label=label("trigger / lift-off"))
     if strike < fall:
@@ -329,7 +329,7 @@ def _figure(config, outcome, series, foot, reasons, path):
       top.plot(closed[:, 0], closed[:, 1], color=colors[f], lw=1.0 if drawn is None else 1.5,
                ls="--" if drawn is None else "-", label=label)
       drawn = feet[i, f]
-  for k, foot_name, p, _, strike in steps_taken(outcome, float(config.swing)):
+  for k, foot_name, p, _, strike in steps_taken(outcome):
     top.plot(*p, "x", color=colors[names.index(foot_name)], ms=9, mew=2,
              label=f"footstep {k + 1} [{p[0]:.3f}, {p[1]:.3f}]")
   top.plot(series["xi"][:, 0], series["xi"][:, 1], color="tab:orange", label="DCM ξ")

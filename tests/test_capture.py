@@ -26,6 +26,27 @@ def dcm_maps(tmp_path_factory):
           capture.run(paper, str(out / "paper.npz"), progress=False), out)
 
 
+def test_shorter_swings_fill_the_larger_one_step_region(dcm_maps, tmp_path):
+  """With `swing_min` 0.3 s a step may swing 0.3, 0.4 or 0.5 s: the map fills the 1-step
+  region of the 0.3 s swing (capturability theory: larger than the 0.5 s one wherever a
+  step helps, the 0-step one elsewhere) and stays inside it; the steps beyond the 0.5 s
+  region are the faster ones."""
+  reach = dcm_maps[0]
+  fast = capture.run(capture.CaptureConfig(**DCM_GRID, **REACH, swing_min=0.3),
+                     str(tmp_path / "fast.npz"), progress=False)
+  bound, slow = fast["analytic_offset"], reach["analytic_offset"]
+  helps = slow > reach["analytic_zero_step"] + 1e-9
+  assert helps.sum() >= 4 and np.all(bound[helps] > slow[helps] + 0.02)
+  np.testing.assert_allclose(bound[~helps], slow[~helps])
+  cell = fast["offset"][1] - fast["offset"][0]
+  for j, row in enumerate(fast["recovered"]):
+    assert np.all(fast["offset"][row] <= bound[j] + cell), np.degrees(fast["direction"][j])
+  assert np.all(reach_per_direction(fast) / bound >= 0.9), reach_per_direction(fast) / bound
+  beyond = fast["recovered"] & (fast["offset"][None] > reach["analytic_offset"][:, None] + cell)
+  swing = fast["step_time"][..., 0] - fast["step_lift"][..., 0]
+  assert beyond.any() and np.all(swing[beyond] < 0.5 - 1e-3)
+
+
 def reach_per_direction(result):
   """The first offset that fails, per direction (the recovered set's radius)."""
   offsets, recovered = result["offset"], result["recovered"]
@@ -173,6 +194,9 @@ def test_gains_file_sets_the_config_keys(tmp_path):
     ({"gains": {"k_xi": [2.0, 2.0, 7.5]}}, "gains"),
     ({"Q": [-1.0, 0.0]}, "Q"),
     ({"bogus": 1}, "unknown config key"),
+    ({"swing_min": 0.6}, "swing_min: must be > 0 and ≤ swing"),
+    ({"swing": 0.4, "swing_min": 0.45}, "swing_min: must be > 0 and ≤ swing"),
+    ({"swing_min": 0.0}, "swing_min"),
 ])
 def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
   path = tmp_path / "c.json"

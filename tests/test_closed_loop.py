@@ -50,6 +50,35 @@ def test_double_support_polygon_is_the_hull_of_both_feet():
                              np.unique(np.asarray(foot + feet[1]), axis=0))
 
 
+def test_box_distance_is_the_minkowski_sum_with_the_box():
+  """`polygon.box_distance` ≤ 0 exactly on P ⊕ B, against a Delaunay test of the hull of
+  every corner moved by every box corner: staggered feet (slanted hull edges), random
+  polygons, boxes of unequal sides; its value against the distance beyond the hull's
+  faces."""
+  from scipy.spatial import ConvexHull, Delaunay
+
+  rng = np.random.default_rng(11)
+  foot = jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1), jnp.float32)
+  for trial in range(12):
+    if trial < 6:
+      feet = jnp.asarray([[0.0, -0.08], rng.uniform([-0.5, 0.15], [0.5, 0.6])], jnp.float32)
+      corners = types.support_polygon(foot, feet, jnp.array([True, True]))
+    else:
+      from reference import random_polygon
+      corners = jnp.asarray(random_polygon(rng, 6, (0.0, 0.0), 0.2), jnp.float32)
+    half = rng.uniform(0.0, 0.05, 2)
+    square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+    grown = (np.asarray(corners, float)[:, None] + square[None]).reshape(-1, 2)
+    hull, faces = Delaunay(grown), ConvexHull(grown).equations
+    points = rng.uniform(grown.min(0) - 0.05, grown.max(0) + 0.05, (300, 2))
+    got = np.asarray(jax.vmap(polygon.box_distance, (0, None, None))(
+        jnp.asarray(points, jnp.float32), corners, jnp.asarray(half, jnp.float32)))
+    beyond = np.max(points @ faces[:, :2].T + faces[:, 2], 1)
+    np.testing.assert_allclose(got, beyond, atol=1e-5)
+    keep = np.abs(beyond) > 1e-5
+    np.testing.assert_array_equal((got <= 0)[keep], (hull.find_simplex(points) >= 0)[keep])
+
+
 def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
   env = envs.make("lip", dtype="float64")
   scenario = types.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
@@ -285,8 +314,8 @@ def test_step_choice_takes_a_capturing_plan_first():
                             jnp.zeros(3))
     state = controller.init(robot, params, obs, False, 0, 2)
     plans = jax.vmap(step.solve)(controller.problems(robot, params, state, obs))
-    captured = jax.vmap(controller.captures, (None, None, 0, 0, 0))(robot, params, plans, feet,
-                                                                    jnp.arange(2))
+    captured = jax.vmap(controller.captures, (None, 0, 0, 0, None))(
+        robot, plans, feet, jnp.arange(2), params.trigger_margin)
     chosen = controller.begin_step(robot, params, state, obs)
     return plans, captured, chosen.stance
 
@@ -317,6 +346,86 @@ def test_step_choice_takes_a_capturing_plan_first():
   np.testing.assert_array_equal(np.asarray(stance_cost)[ok.any(1)], np.argmin(cost, 1)[ok.any(1)])
   with pytest.raises(ValueError, match="step_choice"):
     config_lib.to_params(config_lib.ControllerConfig(step_choice="nearest"))
+
+
+def test_step_timing_takes_the_longest_swing_that_captures_a_lasting_disturbance():
+  """With `swing_min` < swing, `begin_step` against the rule recomputed another way: each
+  candidate swing time's two QPs by quadprog, ξ_f moved by (e^{ωT} − 1)·l̇_d/(mω²) for the
+  DOB's disturbance lasting the swing, held where it lies in the hull of the double
+  support's corners; the longest swing that holds it (else the shortest), then capture
+  (the corners moved by the CMP box grown by the trigger margin) first and cost. Random DCM states and disturbances on the humanoid-sized foot with a 1 cm box."""
+  from scipy.spatial import ConvexHull
+
+  from reference import solve_quadprog
+
+  from dcmjax import config as config_lib
+  from dcmjax import tracking
+
+  robot = PLANT.robot._replace(foot=jnp.asarray(polygon.rectangle((0.0, 0.0), 0.17, 0.07)),
+                               cmp_offset_max=jnp.full(2, 0.01, jnp.float32))
+  params = config_lib.to_params(config_lib.ControllerConfig(swing_min=0.3))
+  np.testing.assert_allclose(np.asarray(controller.swing_times(params)), [0.3, 0.4, 0.5])
+  feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
+  rng = np.random.default_rng(7)
+  n = 200
+  xi = jnp.asarray(rng.uniform(-0.25, 0.25, (n, 2)), jnp.float32)
+  v = jnp.asarray(rng.uniform(-0.8, 0.8, (n, 2)), jnp.float32)
+  force = jnp.asarray(np.concatenate([rng.uniform(-150, 150, (n, 2)) * (rng.random((n, 1)) < 0.7),
+                                      np.zeros((n, 1))], 1), jnp.float32)
+
+  def choose(xi, v, force):
+    omega = jnp.sqrt(9.81 / robot.height)
+    obs = types.Observation(jnp.float32(0.0), jnp.concatenate([xi - v / omega, robot.height[None]]),
+                            jnp.concatenate([v, jnp.zeros(1)]), feet, jnp.array([True, True]),
+                            jnp.zeros(3))
+    state = controller.init(robot, params, obs, False, 0, 2)
+    state = state._replace(tracker=state.tracker._replace(dob=tracking.DOBState(force)))
+    disturbance = tracking.dob_estimate(params.dob, state.tracker.dob)
+    chosen = controller.begin_step(robot, params, state, obs)
+    return (controller.problems(robot, params, state, obs), disturbance, chosen.swing,
+            chosen.stance, chosen.footstep, chosen.stepping)
+
+  problems, disturbance, swing, stance, footstep, stepping = jax.jit(jax.vmap(choose))(xi, v, force)
+  box = float(robot.cmp_offset_max[0])
+  square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+  mass, omega = float(robot.mass), float(np.sqrt(9.81 / robot.height))
+  times = (0.3, 0.4, 0.5)
+  checked, fast = 0, 0
+  for i in range(n):
+    plans = {}
+    for T in times:
+      for k in range(2):
+        problem = {f: np.asarray(getattr(problems, f)[i, k], float)
+                   for f in problems._fields if f != "corner_mask"}
+        plan = solve_quadprog(**{**problem, "swing_time": T})
+        placed = np.where((np.arange(2) == k)[:, None], np.asarray(feet), plan["footstep"])
+        corners = np.concatenate([np.asarray(robot.foot) + f for f in placed])
+        # Signed distances to the faces of the hull grown by `grow` (≤ 0 inside).
+        faces = {grow: ConvexHull((corners[:, None] + grow * square[None]).reshape(-1, 2))
+                 .equations for grow in (0.0, box + float(params.trigger_margin))}
+        side = lambda p, grow: float(np.max(faces[grow][:, :2] @ p + faces[grow][:, 2]))
+        drift = np.asarray(disturbance[i, :2], float) / (mass * omega**2)
+        lasting = plan["xi_f"] + (np.exp(omega * T) - 1) * drift
+        capture = side(plan["xi_f"], box + float(params.trigger_margin))
+        holds = side(lasting, 0.0)
+        plans[T, k] = (plan, capture <= 0, holds <= 0, min(abs(capture), abs(holds)))
+    robust = [T for (T, k), p in plans.items() if p[2]]
+    pick = max(robust) if robust else min(times)
+    pool = [k for k in range(2) if plans[pick, k][1]] or [0, 1]
+    k = min(pool, key=lambda k: plans[pick, k][0]["cost"] * (1.0 + 1e-4 * k))
+    # Near a capture boundary or a cost tie float32 may decide the other way: skip those.
+    edges = [p[3] for p in plans.values()]
+    costs = [plans[pick, j][0]["cost"] for j in pool]
+    if min(edges) < 2e-3 or (len(costs) == 2 and abs(costs[0] - costs[1]) <
+                              1e-3 * max(costs) + 1e-7):
+      continue
+    assert bool(stepping[i])
+    assert float(swing[i]) == pytest.approx(pick, abs=1e-6), i
+    assert int(stance[i]) == k, i
+    np.testing.assert_allclose(np.asarray(footstep[i]), plans[pick, k][0]["footstep"], atol=2e-3)
+    checked += 1
+    fast += pick < 0.5
+  assert checked > 100 and 10 < fast < checked, (checked, fast)
 
 
 def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
