@@ -19,8 +19,9 @@ The .npz schema (a contract):
     peak_dcm_error, steps, step_foot (…, S), step_pos (…, S, 2), step_lift
     (…, S), step_time (…, S): the full `rollout.Outcome`;
   analytic_offset (n_dir,): the 1-step bound (dcm space; at the shortest swing
-    a step may take, `swing_min`; the 0-step bound is analytic_zero_step); push space: analytic_zero_step_magnitude, the
-    largest push held without a step (N);
+    a step may take, `swing_min`; the 0-step bound is analytic_zero_step);
+    push space: analytic_zero_step_magnitude, the largest push held without a
+    step (N);
   config: JSON, everything needed to rerun (`CaptureConfig`).
 
 Chunks: the flattened grid is cut into chunks of one size (fixed at the first
@@ -435,8 +436,7 @@ def analytic(config: CaptureConfig, directions):
     d0, d1 = capturability.capture_bounds(directions, corners, config.stance,
                                           config.cmp_offset_max, config.step_min,
                                           config.step_max, config.omega,
-                                          config.swing if config.swing_min is None
-                                          else config.swing_min)
+                                          min(config_lib.swing_times(config)))
     return {"analytic_offset": d1, "analytic_zero_step": d0}
   # Push space, no step. A push F along u for τ, from rest at o (the feet's mean), gives
   # ξ(τ) − o = (e^{ωτ} − 1)(F u/(mω²) − (r̄ − o)), r̄ in H = double-support polygon ⊕ B

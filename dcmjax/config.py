@@ -70,6 +70,21 @@ class ControllerConfig:
 
 
 STEP_CHOICES = ("capture", "cost")
+SWING_CHOICES = 3  # swing times a step chooses from where `swing_min` < swing
+
+
+def swing_times(config: ControllerConfig) -> list:
+  """The swing times a step may take, s: `swing` alone (the paper's), or SWING_CHOICES
+  from `swing_min` to `swing`, evenly spaced; ValueError naming swing_min."""
+  if config.swing_min is None or config.swing_min == config.swing:
+    return [config.swing]
+  try:
+    lo, hi = float(config.swing_min), float(config.swing)
+  except (TypeError, ValueError):
+    raise ValueError(f"swing_min: expected a number, got {config.swing_min!r}") from None
+  if not 0 < lo <= hi:
+    raise ValueError(f"swing_min: must be > 0 and ≤ swing ({hi} s), got {lo}")
+  return np.linspace(lo, hi, SWING_CHOICES).tolist()
 CONTROLLER_KEYS = tuple(f.name for f in dataclasses.fields(ControllerConfig))
 
 
@@ -92,13 +107,14 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
   if config.step_choice not in STEP_CHOICES:
     raise ValueError(f"step_choice: expected one of {', '.join(STEP_CHOICES)}, got "
                      f"{config.step_choice!r}")
+  times = swing_times(config)
   try:
     params = controller.ControllerParams(
         **fields, Q=f(config.Q), R=f(config.R), C=f(config.C), step_min=f(config.step_min),
         step_max=f(config.step_max), trigger_margin=f(config.trigger_margin),
         timing=trajectory.StepTiming(f(config.swing), f(config.double_support),
                                      f(config.final_double_support)),
-        swing_min=f(config.swing if config.swing_min is None else config.swing_min),
+        swing_times=f(times),
         preview=f(config.preview), plan_margin=f(config.plan_margin),
         replan_until=f(config.replan_until),
         capture_first=f(float(config.step_choice == "capture")))
@@ -106,7 +122,8 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
     raise ValueError(f"controller config: not numbers ({e})") from None
   reference = dict(_paths(controller.default_params()))
   for name, leaf in _paths(params):
-    if name in reference and np.shape(leaf) != np.shape(reference[name]):
+    if name in reference and name != "swing_times" and (np.shape(leaf)
+                                                         != np.shape(reference[name])):
       raise ValueError(f"{name}: expected shape {np.shape(reference[name])}, got "
                        f"{np.shape(leaf)}")
   controller.check_params(params)

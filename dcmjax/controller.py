@@ -50,8 +50,8 @@ class ControllerParams(NamedTuple):
   step_max: jax.Array        # (2,)
   trigger_margin: jax.Array  # () m
   timing: trajectory.StepTiming  # swing, double support, final double support, s
-  swing_min: jax.Array       # () s: the shortest swing a step may take (ours; `begin_step`);
-                             #   = timing.swing, the default: the paper's fixed swing
+  swing_times: jax.Array     # (K,) s, ascending: the swing times a step may take (ours;
+                             #   `begin_step`); (timing.swing,), the default: the paper's
   preview: jax.Array         # () share of the DOB's disturbance estimate the QP assumes lasts
                              #   the swing: ξ0 + preview·l̇_d/(mω²) (0: the paper's QP)
   plan_margin: jax.Array     # () m: the QP plans with the CMP box shrunk by this, leaving
@@ -73,7 +73,7 @@ def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
       gains=tracking.paper_pi_gains(dtype), dob=tracking.paper_dob_params(dtype),
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
-      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_min=f(0.5), preview=f(0.0),
+      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_times=f([0.5]), preview=f(0.0),
       plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
@@ -93,9 +93,10 @@ def check_params(params: ControllerParams):
     raise ValueError("step_min: y must be > 0 (the left foot steps left of the right one)")
   if np.any(np.asarray(params.timing) <= 0):
     raise ValueError("timing: phase durations must be > 0")
-  if not 0 < np.asarray(params.swing_min) <= np.asarray(params.timing.swing):
-    raise ValueError(f"swing_min: must be > 0 and ≤ swing ({np.asarray(params.timing.swing)} "
-                     f"s), got {np.asarray(params.swing_min)}")
+  times = np.asarray(params.swing_times)
+  if (times.ndim != 1 or times.size == 0 or np.any(times <= 0) or np.any(np.diff(times) < 0)
+      or np.any(times > np.asarray(params.timing.swing))):
+    raise ValueError(f"swing_times: expected ascending times in (0, swing], got {times}")
   if np.asarray(params.trigger_margin) < 0:
     raise ValueError("trigger_margin: must be ≥ 0")
   for name in ("preview", "plan_margin", "replan_until"):
@@ -105,15 +106,12 @@ def check_params(params: ControllerParams):
     raise ValueError(f"capture_first: must be 0 or 1, got {np.asarray(params.capture_first)}")
 
 
-SWING_CANDIDATES = 3  # swing times a step chooses from (`swing_times`)
-
-
 class ControllerState(NamedTuple):
   tracker: tracking.TrackerState
   stepping: jax.Array   # () bool: following a step trajectory
   stance: jax.Array     # () int32, the current step's stance foot
   start: jax.Array      # () s, the current step's start (lift-off)
-  swing: jax.Array      # () s, its swing time (`swing_times`)
+  swing: jax.Array      # () s, its swing time (one of `swing_times`)
   traj: trajectory.Trajectory
   footstep: jax.Array   # (2,) the current step's landing point, m
   steps: jax.Array      # () int32, steps started
@@ -212,41 +210,33 @@ def captures(robot: Robot, plan: step.StepPlan, stance_pos, stance, margin):
   return polygon.box_distance(plan.xi_f, support, robot.cmp_offset_max + margin) <= 0
 
 
-def swing_times(params: ControllerParams):
-  """(SWING_CANDIDATES,) s: the swing times a step may take, from `swing_min` to
-  `timing.swing`, evenly spaced (all the paper's where swing_min = swing)."""
-  k = jnp.arange(SWING_CANDIDATES, dtype=params.swing_min.dtype) / (SWING_CANDIDATES - 1)
-  return params.swing_min + (params.timing.swing - params.swing_min) * k
-
-
 def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
                obs: Observation) -> ControllerState:
   """Starts a step: the QPs (either foot as stance, each swing time), a converged plan,
   its trajectory.
 
-  The swing time (ours; `swing_times`): the longest for which a converged plan
+  The swing time, of `swing_times` (ours): the longest for which a converged plan
   leaves the DCM inside the new double support, where the CoP alone holds it and
   the CMP box is left in reserve (`captures` with margin −box), even if the
   disturbance the DOB estimates now lasts the whole swing, which moves ξ_f by
   (e^{ωT} − 1)·l̇_d/(mω²); where none does, the shortest, whose plans may use
   the box. (A plan at the edge of a swing time's capture region, held by the
-  box, fails under small tracking errors.) With `swing_min` = swing (the
-  default) it is the paper's fixed swing.
+  box, fails under small tracking errors.) With the one time `timing.swing`
+  (the default) it is the paper's fixed swing, and two QPs are solved.
 
   The foot, among that swing time's plans (`capture_first` 1, the default):
   of the converged plans, those that capture the DCM (`captures` with the
-  trigger margin), else all of them; of those the cheaper. A plan that leaves the DCM to a further step is taken
-  only where neither captures; the bounds keep a footstep from crossing the
-  stance foot (`step_min` y > 0). With `capture_first` 0 it is the cheaper
-  converged plan, the paper's rule.
+  trigger margin), else all of them; of those the cheaper. A plan that leaves
+  the DCM to a further step is taken only where neither captures; the bounds
+  keep a footstep from crossing the stance foot (`step_min` y > 0). With
+  `capture_first` 0 it is the cheaper converged plan, the paper's rule.
 
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
   """
-  swings = swing_times(params)
   # 2K QPs, k-major: plan i has swing time times[i] and stance foot stance_of[i].
-  times = jnp.repeat(swings, 2)
-  stance_of = jnp.tile(jnp.arange(2), swings.shape[0])
+  times = jnp.repeat(params.swing_times, 2)
+  stance_of = jnp.tile(jnp.arange(2), params.swing_times.shape[0])
   grid = jax.tree.map(lambda x: x[stance_of], problems(robot, params, state, obs))
   plans = jax.vmap(step.solve)(grid._replace(swing_time=times))
   allowed = plans.converged & jnp.isfinite(plans.cost) & (
@@ -257,9 +247,9 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   lasting = plans._replace(xi_f=plans.xi_f + (jnp.exp(omega * times) - 1.0)[:, None] * drift)
   robust = allowed & capture(robot, lasting, obs.feet[stance_of], stance_of,
                              -robot.cmp_offset_max)
-  swing = jnp.where(jnp.any(robust), jnp.max(jnp.where(robust, times, -jnp.inf)),
-                    jnp.min(jnp.where(allowed, times, jnp.inf)))
-  allowed = allowed & (times == swing)
+  longest = jnp.where(jnp.any(robust), jnp.max(jnp.where(robust, times, -jnp.inf)),
+                      jnp.min(jnp.where(allowed, times, jnp.inf)))
+  allowed = allowed & (times == longest)
   captured = capture(robot, plans, obs.feet[stance_of], stance_of, params.trigger_margin)
   preferred = allowed & (captured | (params.capture_first < 0.5))
   pool = jnp.where(jnp.any(preferred), preferred, allowed)

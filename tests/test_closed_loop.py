@@ -348,12 +348,13 @@ def test_step_choice_takes_a_capturing_plan_first():
     config_lib.to_params(config_lib.ControllerConfig(step_choice="nearest"))
 
 
-def test_step_timing_takes_the_longest_swing_that_captures_a_lasting_disturbance():
+def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_disturbance():
   """With `swing_min` < swing, `begin_step` against the rule recomputed another way: each
   candidate swing time's two QPs by quadprog, ξ_f moved by (e^{ωT} − 1)·l̇_d/(mω²) for the
   DOB's disturbance lasting the swing, held where it lies in the hull of the double
   support's corners; the longest swing that holds it (else the shortest), then capture
-  (the corners moved by the CMP box grown by the trigger margin) first and cost. Random DCM states and disturbances on the humanoid-sized foot with a 1 cm box."""
+  (the corners moved by the CMP box grown by the trigger margin) first and cost. Random DCM
+  states and disturbances on the humanoid-sized foot with a 1 cm box."""
   from scipy.spatial import ConvexHull
 
   from reference import solve_quadprog
@@ -364,7 +365,7 @@ def test_step_timing_takes_the_longest_swing_that_captures_a_lasting_disturbance
   robot = PLANT.robot._replace(foot=jnp.asarray(polygon.rectangle((0.0, 0.0), 0.17, 0.07)),
                                cmp_offset_max=jnp.full(2, 0.01, jnp.float32))
   params = config_lib.to_params(config_lib.ControllerConfig(swing_min=0.3))
-  np.testing.assert_allclose(np.asarray(controller.swing_times(params)), [0.3, 0.4, 0.5])
+  np.testing.assert_allclose(np.asarray(params.swing_times), [0.3, 0.4, 0.5])
   feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
   rng = np.random.default_rng(7)
   n = 200
@@ -385,7 +386,8 @@ def test_step_timing_takes_the_longest_swing_that_captures_a_lasting_disturbance
     return (controller.problems(robot, params, state, obs), disturbance, chosen.swing,
             chosen.stance, chosen.footstep, chosen.stepping)
 
-  problems, disturbance, swing, stance, footstep, stepping = jax.jit(jax.vmap(choose))(xi, v, force)
+  problems, disturbance, swing, stance, footstep, stepping = jax.jit(jax.vmap(choose))(
+      xi, v, force)
   box = float(robot.cmp_offset_max[0])
   square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
   mass, omega = float(robot.mass), float(np.sqrt(9.81 / robot.height))
@@ -462,6 +464,9 @@ def test_bad_rollout_input():
     controller.check_params(PARAMS._replace(step_min=jnp.array([0.0, 0.7])))
   with pytest.raises(ValueError, match="Q"):
     controller.check_params(PARAMS._replace(Q=jnp.array([-1.0, 0.0])))
+  for times in ([0.3, 0.6], [0.4, 0.3], [0.0, 0.5], []):
+    with pytest.raises(ValueError, match="swing_times: expected ascending times in"):
+      controller.check_params(PARAMS._replace(swing_times=jnp.array(times)))
   with pytest.raises(ValueError, match="foot"):
     envs.make("lip", foot=((0.0, 0.0), (0.1, 0.0), (0.2, 0.0)))
   with pytest.raises(ValueError, match="mass"):
