@@ -289,6 +289,21 @@ def test_standing_trigger_leaves_no_dcm_it_cannot_hold(box):
   assert 0 < fired.sum() < len(fired)
 
 
+# The humanoid-sized foot (its sole less the CoP margin) with a 1 cm CMP box.
+HUMANOID_SIZED = PLANT.robot._replace(
+    foot=jnp.asarray(polygon.rectangle((0.0, 0.0), 0.17, 0.07)),
+    cmp_offset_max=jnp.full(2, 0.01, jnp.float32))
+
+
+def _double_stance(robot, feet, xi, v):
+  """An observation in double stance at t = 0 whose DCM is `xi` (2,), CoM velocity `v` (2,)
+  at the robot's height."""
+  omega = jnp.sqrt(9.81 / robot.height)
+  return types.Observation(jnp.float32(0.0), jnp.concatenate([xi - v / omega, robot.height[None]]),
+                           jnp.concatenate([v, jnp.zeros(1)]), feet, jnp.array([True, True]),
+                           jnp.zeros(3))
+
+
 def test_step_choice_takes_a_capturing_plan_first():
   """`captures` against an independent test (the point in the hull of the double support's
   corners each moved by the corners of the CMP box grown by the trigger margin, a
@@ -300,18 +315,14 @@ def test_step_choice_takes_a_capturing_plan_first():
   from dcmjax import config as config_lib
   from dcmjax import step
 
-  robot = PLANT.robot._replace(foot=jnp.asarray(polygon.rectangle((0.0, 0.0), 0.17, 0.07)),
-                               cmp_offset_max=jnp.full(2, 0.01, jnp.float32))
+  robot = HUMANOID_SIZED
   feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
   rng = np.random.default_rng(3)
   xi = jnp.asarray(rng.uniform(-0.3, 0.3, (300, 2)), jnp.float32)
   v = jnp.asarray(rng.uniform(-1.0, 1.0, (300, 2)), jnp.float32)
 
   def choose(params, xi, v):
-    omega = jnp.sqrt(9.81 / robot.height)
-    obs = types.Observation(jnp.float32(0.0), jnp.concatenate([xi - v / omega, robot.height[None]]),
-                            jnp.concatenate([v, jnp.zeros(1)]), feet, jnp.array([True, True]),
-                            jnp.zeros(3))
+    obs = _double_stance(robot, feet, xi, v)
     state = controller.init(robot, params, obs, False, 0, 2)
     plans = jax.vmap(step.solve)(controller.problems(robot, params, state, obs))
     captured = jax.vmap(controller.captures, (None, 0, 0, 0, None))(
@@ -362,8 +373,7 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
   from dcmjax import config as config_lib
   from dcmjax import tracking
 
-  robot = PLANT.robot._replace(foot=jnp.asarray(polygon.rectangle((0.0, 0.0), 0.17, 0.07)),
-                               cmp_offset_max=jnp.full(2, 0.01, jnp.float32))
+  robot = HUMANOID_SIZED
   params = config_lib.to_params(config_lib.ControllerConfig(swing_min=0.3))
   np.testing.assert_allclose(np.asarray(params.swing_times), [0.3, 0.4, 0.5])
   feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
@@ -375,10 +385,7 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
                                       np.zeros((n, 1))], 1), jnp.float32)
 
   def choose(xi, v, force):
-    omega = jnp.sqrt(9.81 / robot.height)
-    obs = types.Observation(jnp.float32(0.0), jnp.concatenate([xi - v / omega, robot.height[None]]),
-                            jnp.concatenate([v, jnp.zeros(1)]), feet, jnp.array([True, True]),
-                            jnp.zeros(3))
+    obs = _double_stance(robot, feet, xi, v)
     state = controller.init(robot, params, obs, False, 0, 2)
     state = state._replace(tracker=state.tracker._replace(dob=tracking.DOBState(force)))
     disturbance = tracking.dob_estimate(params.dob, state.tracker.dob)
