@@ -433,10 +433,23 @@ def analytic(config: CaptureConfig, directions):
   """The analytic bounds of the .npz (module docstring)."""
   corners = np.asarray(config.corners, float)
   if config.space == "dcm":
-    d0, d1 = capturability.capture_bounds(directions, corners, config.stance,
-                                          config.cmp_offset_max, config.step_min,
-                                          config.step_max, config.omega,
-                                          min(config_lib.swing_times(config)))
+    # C1 of each swing time, its step box cut to the swing foot's reach from the other
+    # foot (`controller.reach_bounds`); a step may take any of them, so C1 is their union.
+    # Each is convex and holds C0 ∋ stance, so along a ray the union's bound is the largest.
+    lift = np.asarray(config.other_foot_corners, float).mean(0) - corners.mean(0)
+    speed = config_lib.swing_speed(config)
+    # With no swing time reaching the step box, no step: C1 = C0.
+    d0 = capturability.capture_bounds(directions, corners, config.stance,
+                                      config.cmp_offset_max, config.step_min,
+                                      config.step_max, config.omega, config.swing)[0]
+    d1 = d0
+    for swing in config_lib.swing_times(config):
+      lo = np.maximum(config.step_min, lift - speed * swing)
+      hi = np.minimum(config.step_max, lift + speed * swing)
+      if np.all(lo <= hi):
+        d1 = np.maximum(d1, capturability.capture_bounds(
+            directions, corners, config.stance, config.cmp_offset_max, lo, hi, config.omega,
+            swing)[1])
     return {"analytic_offset": d1, "analytic_zero_step": d0}
   # Push space, no step. A push F along u for τ, from rest at o (the feet's mean), gives
   # ξ(τ) − o = (e^{ωτ} − 1)(F u/(mω²) − (r̄ − o)), r̄ in H = double-support polygon ⊕ B

@@ -12,6 +12,7 @@ FILE.json` and `--gains FILE` set them. `to_params` converts and validates
 """
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +54,9 @@ class ControllerConfig:
   final_double_support: float = _plain(_PAPER.timing.final_double_support)  # s
   swing_min: float | None = None  # s, the shortest swing a step may take (ours;
                                   #   `controller.begin_step`); None: swing, the paper's timing
+  swing_speed: float | None = None  # m/s, the swing foot's most mean speed, lift-off to
+                                    #   footstep, per axis (ours; `controller.reach_bounds`);
+                                    #   None: no limit, the paper's step box alone
   preview: float = _plain(_PAPER.preview)            # share of the DOB estimate the QP previews
   plan_margin: float = _plain(_PAPER.plan_margin)    # m, CMP box headroom left by the QP
   replan_until: float = _plain(_PAPER.replan_until)  # s of a swing left when replanning stops
@@ -85,6 +89,19 @@ def swing_times(config: ControllerConfig) -> list:
   if not 0 < lo <= hi:
     raise ValueError(f"swing_min: must be > 0 and ≤ swing ({hi} s), got {lo}")
   return np.linspace(lo, hi, SWING_CHOICES).tolist()
+
+
+def swing_speed(config: ControllerConfig) -> float:
+  """`swing_speed`, m/s (inf where None: no limit); ValueError naming it."""
+  if config.swing_speed is None:
+    return math.inf
+  value = config.swing_speed
+  if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+      math.isfinite(value) and value > 0):
+    raise ValueError(f"swing_speed: expected a speed > 0 m/s or null, got {value!r}")
+  return float(value)
+
+
 CONTROLLER_KEYS = tuple(f.name for f in dataclasses.fields(ControllerConfig))
 
 
@@ -114,7 +131,7 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
         step_max=f(config.step_max), trigger_margin=f(config.trigger_margin),
         timing=trajectory.StepTiming(f(config.swing), f(config.double_support),
                                      f(config.final_double_support)),
-        swing_times=f(times),
+        swing_times=f(times), swing_speed=f(swing_speed(config)),
         preview=f(config.preview), plan_margin=f(config.plan_margin),
         replan_until=f(config.replan_until),
         capture_first=f(float(config.step_choice == "capture")))

@@ -11,9 +11,10 @@ only where they are needed (`dcmjax.loop.step` calls them):
   `needs_step`: the DCM is outside the support polygon by more than
       `trigger_margin` (paper: 1.5 cm) in double support, or the scenario
       starts with a step;
-  `begin_step`: the two QPs (Eq. 11–14), one with each foot as the stance
-      foot, solved in one batch; the cheaper converged plan and its DCM
-      trajectory (Sec. IV-C);
+  `begin_step`: the QPs (Eq. 11–14), one with each foot as the stance foot
+      (and each swing time), solved in one batch, with the footstep where the
+      swing foot can reach it; a converged plan and its DCM trajectory
+      (Sec. IV-C);
   `needs_replan`, `replan_step`: with replanning on, the footstep re-solved
       during a swing;
   `finish`: track the reference with the DOB-augmented PI law (Eq. 5–9);
@@ -52,6 +53,9 @@ class ControllerParams(NamedTuple):
   timing: trajectory.StepTiming  # swing, double support, final double support, s
   swing_times: jax.Array     # (K,) s, ascending: the swing times a step may take (ours;
                              #   `begin_step`); (timing.swing,), the default: the paper's
+  swing_speed: jax.Array     # () m/s: the swing foot's mean speed from lift-off to the
+                             #   footstep at most this, per axis (ours; `reach_bounds`);
+                             #   inf, the default: no limit (the paper's)
   preview: jax.Array         # () share of the DOB's disturbance estimate the QP assumes lasts
                              #   the swing: ξ0 + preview·l̇_d/(mω²) (0: the paper's QP)
   plan_margin: jax.Array     # () m: the QP plans with the CMP box shrunk by this, leaving
@@ -73,17 +77,22 @@ def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
       gains=tracking.paper_pi_gains(dtype), dob=tracking.paper_dob_params(dtype),
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
-      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_times=f([0.5]), preview=f(0.0),
+      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_times=f([0.5]),
+      swing_speed=f(jnp.inf), preview=f(0.0),
       plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
 
 def check_params(params: ControllerParams):
-  """ValueError naming the field: non-finite, negative weights or times, min > max."""
-  for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+  """ValueError naming the field: non-finite (but swing_speed, which may be inf),
+  negative weights or times, min > max."""
+  for path, leaf in jax.tree_util.tree_leaves_with_path(params._replace(swing_speed=0.0)):
     name = jax.tree_util.keystr(path)
     if not np.all(np.isfinite(np.asarray(leaf))):
       raise ValueError(f"controller{name}: contains NaN or inf")
+  speed = np.asarray(params.swing_speed)
+  if speed.shape != () or not speed > 0:
+    raise ValueError(f"swing_speed: expected one speed > 0 m/s (inf: no limit), got {speed}")
   for name in ("Q", "R", "C"):
     if np.any(np.asarray(getattr(params, name)) < 0):
       raise ValueError(f"{name}: must be ≥ 0")
@@ -119,6 +128,7 @@ class ControllerState(NamedTuple):
   forced: jax.Array     # () int32: ... on this stance foot (−1: either)
   no_plan: jax.Array    # () bool: a step was needed and neither QP converged
   over_limit: jax.Array  # () bool: a step was needed after max_steps
+  lift_pos: jax.Array   # (2,) the current step's swing foot at lift-off, m
   step_foot: jax.Array  # (S,) int32 swing foot of step k (−1: none); S = max_steps
   step_pos: jax.Array   # (S, 2) its landing point, m
   step_lift: jax.Array  # (S,) its lift-off time, s
@@ -145,7 +155,7 @@ def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, sta
       tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype),
       params.timing.swing, traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
       jnp.asarray(step_now), jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
-      jnp.full((max_steps,), -1, jnp.int32), jnp.zeros((max_steps, 2), dtype),
+      obs.feet[1 - stance], jnp.full((max_steps,), -1, jnp.int32), jnp.zeros((max_steps, 2), dtype),
       jnp.zeros((max_steps,), dtype), jnp.zeros((max_steps,), dtype), obs.com)
 
 
@@ -171,6 +181,22 @@ def problems(robot: Robot, params: ControllerParams, state: ControllerState,
       cmp_offset_max=two(jnp.maximum(robot.cmp_offset_max - params.plan_margin, 0.0)),
       step_min=lo, step_max=hi,
       Q=two(params.Q), R=two(params.R), C=two(params.C))
+
+
+def reach_bounds(problem: step.StepProblem, lift_pos, swing_speed, swing):
+  """`problem` with its footstep bounds cut to where the swing foot, from `lift_pos` (2,)
+  m at lift-off, gets in the swing time `swing` (s) at a mean speed of `swing_speed` (m/s)
+  per axis (ours): |footstep − lift_pos| ≤ swing_speed·swing, a box, so the bounds stay
+  a box. Broadcasts over a leading axis. Returns (problem, () bool: the two boxes meet;
+  where they don't, the bounds are a point of the stance box and the plan is not taken).
+  """
+  rel = lift_pos - problem.stance
+  reach = swing_speed * jnp.asarray(swing)[..., None]
+  lo = jnp.maximum(problem.step_min, rel - reach)
+  hi = jnp.minimum(problem.step_max, rel + reach)
+  meet = jnp.all(lo <= hi, axis=-1)
+  lo = jnp.minimum(lo, problem.step_max)
+  return problem._replace(step_min=lo, step_max=jnp.maximum(hi, lo)), meet
 
 
 def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
@@ -231,6 +257,10 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   keep a footstep from crossing the stance foot (`step_min` y > 0). With
   `capture_first` 0 it is the cheaper converged plan, the paper's rule.
 
+  Every plan's footstep is where the swing foot gets from where it is in that
+  swing time at `swing_speed` (`reach_bounds`; inf, the default: the step box
+  alone); a swing time whose reach misses the step box has no plan.
+
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.
   """
@@ -238,8 +268,11 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   times = jnp.repeat(params.swing_times, 2)
   stance_of = jnp.tile(jnp.arange(2), params.swing_times.shape[0])
   grid = jax.tree.map(lambda x: x[stance_of], problems(robot, params, state, obs))
-  plans = jax.vmap(step.solve)(grid._replace(swing_time=times))
-  allowed = plans.converged & jnp.isfinite(plans.cost) & (
+  lift_pos = obs.feet[1 - stance_of]
+  grid, reachable = reach_bounds(grid._replace(swing_time=times), lift_pos,
+                                 params.swing_speed, times)
+  plans = jax.vmap(step.solve)(grid)
+  allowed = plans.converged & jnp.isfinite(plans.cost) & reachable & (
       (state.forced < 0) | (stance_of == state.forced))
   capture = jax.vmap(captures, (None, 0, 0, 0, None))
   omega, _ = observed_omega(obs)
@@ -271,7 +304,7 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   return state._replace(
       stepping=state.stepping | start, stance=pick(stance, state.stance),
       start=pick(obs.t, state.start), swing=pick(swing, state.swing),
-      traj=pick(traj, state.traj),
+      traj=pick(traj, state.traj), lift_pos=pick(lift_pos[chosen], state.lift_pos),
       footstep=pick(plan.footstep, state.footstep), steps=state.steps + start.astype(jnp.int32),
       pending=jnp.asarray(False), forced=jnp.asarray(-1, jnp.int32),
       no_plan=state.no_plan | ~feasible,
@@ -306,7 +339,10 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
   elapsed = obs.t - state.start
   left = state.swing - elapsed
   problem = jax.tree.map(lambda x: x[state.stance], problems(robot, params, state, obs))
-  plan = step.solve(problem._replace(swing_time=left))
+  # The reach of the whole swing from lift-off: the box the plan at lift-off met.
+  problem, _ = reach_bounds(problem._replace(swing_time=left), state.lift_pos,
+                            params.swing_speed, state.swing)
+  plan = step.solve(problem)
   omega, _ = observed_omega(obs)
   xi = dcm.dcm(obs.com, obs.com_vel, omega)
   traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[state.stance],

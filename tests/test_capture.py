@@ -45,6 +45,23 @@ def test_shorter_swings_fill_the_larger_one_step_region(dcm_maps, tmp_path):
   beyond = fast["recovered"] & (fast["offset"][None] > reach["analytic_offset"][:, None] + cell)
   swing = fast["step_time"][..., 0] - fast["step_lift"][..., 0]
   assert beyond.any() and np.all(swing[beyond] < 0.5 - 1e-3)
+  # A swing foot of 1 m/s reaches 0.3 m per axis in 0.3 s: the region is that of the
+  # step boxes cut to the reach, smaller where a long step helped; the map fills it too.
+  slow_foot = capture.run(capture.CaptureConfig(**DCM_GRID, **REACH, swing_min=0.3,
+                                                swing_speed=1.0),
+                          str(tmp_path / "slow_foot.npz"), progress=False)
+  cut = slow_foot["analytic_offset"]
+  assert np.all(cut <= bound + 1e-9) and np.any(cut < bound - 0.02)
+  for j, row in enumerate(slow_foot["recovered"]):
+    assert np.all(slow_foot["offset"][row] <= cut[j] + cell), np.degrees(slow_foot["direction"][j])
+  assert np.all(reach_per_direction(slow_foot) / cut >= 0.9), reach_per_direction(slow_foot) / cut
+  saved = json.loads(str(slow_foot["config"]))
+  swing_foot = (np.asarray(saved["stance"]) + np.mean(saved["other_foot_corners"], 0)
+                - np.mean(saved["corners"], 0))
+  stepped = slow_foot["steps"] > 0
+  travel = np.abs(slow_foot["step_pos"][..., 0, :] - swing_foot)[stepped]
+  duration = (slow_foot["step_time"] - slow_foot["step_lift"])[..., 0][stepped]
+  assert stepped.sum() > 20 and np.all(travel <= 1.0 * duration[:, None] + 1e-4)
 
 
 def reach_per_direction(result):
@@ -197,6 +214,8 @@ def test_gains_file_sets_the_config_keys(tmp_path):
     ({"swing_min": 0.6}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing": 0.4, "swing_min": 0.45}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing_min": 0.0}, "swing_min"),
+    ({"swing_speed": 0}, "swing_speed: expected a speed > 0 m/s or null"),
+    ({"swing_speed": "fast"}, "swing_speed: expected null or a finite number"),
 ])
 def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
   path = tmp_path / "c.json"

@@ -360,8 +360,10 @@ def test_step_choice_takes_a_capturing_plan_first():
 
 
 def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_disturbance():
-  """With `swing_min` < swing, `begin_step` against the rule recomputed another way: each
-  candidate swing time's two QPs by quadprog, ξ_f moved by (e^{ωT} − 1)·l̇_d/(mω²) for the
+  """With `swing_min` < swing and `swing_speed`, `begin_step` against the rule recomputed
+  another way: each candidate swing time's two QPs by quadprog, the footstep bounded
+  also by |footstep − swing foot| ≤ swing_speed·T (no plan where that misses the step
+  box), ξ_f moved by (e^{ωT} − 1)·l̇_d/(mω²) for the
   DOB's disturbance lasting the swing, held where it lies in the hull of the double
   support's corners; the longest swing that holds it (else the shortest), then capture
   (the corners moved by the CMP box grown by the trigger margin) first and cost. Random DCM
@@ -374,7 +376,8 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
   from dcmjax import tracking
 
   robot = HUMANOID_SIZED
-  params = config_lib.to_params(config_lib.ControllerConfig(swing_min=0.3))
+  speed = 1.2
+  params = config_lib.to_params(config_lib.ControllerConfig(swing_min=0.3, swing_speed=speed))
   np.testing.assert_allclose(np.asarray(params.swing_times), [0.3, 0.4, 0.5])
   feet = jnp.array([[0.0, -0.076], [0.0, 0.076]], jnp.float32)
   rng = np.random.default_rng(7)
@@ -399,14 +402,19 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
   square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
   mass, omega = float(robot.mass), float(np.sqrt(9.81 / robot.height))
   times = (0.3, 0.4, 0.5)
-  checked, fast = 0, 0
+  checked, fast, cut = 0, 0, 0
   for i in range(n):
     plans = {}
     for T in times:
       for k in range(2):
         problem = {f: np.asarray(getattr(problems, f)[i, k], float)
                    for f in problems._fields if f != "corner_mask"}
-        plan = solve_quadprog(**{**problem, "swing_time": T})
+        lift = np.asarray(feet[1 - k], float) - problem["stance"]
+        lo = np.maximum(problem["step_min"], lift - speed * T)
+        hi = np.minimum(problem["step_max"], lift + speed * T)
+        if np.any(lo > hi):
+          continue
+        plan = solve_quadprog(**{**problem, "swing_time": T, "step_min": lo, "step_max": hi})
         placed = np.where((np.arange(2) == k)[:, None], np.asarray(feet), plan["footstep"])
         corners = np.concatenate([np.asarray(robot.foot) + f for f in placed])
         # Signed distances to the faces of the hull grown by `grow` (≤ 0 inside).
@@ -419,8 +427,9 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
         holds = side(lasting, 0.0)
         plans[T, k] = (plan, capture <= 0, holds <= 0, min(abs(capture), abs(holds)))
     robust = [T for (T, k), p in plans.items() if p[2]]
-    pick = max(robust) if robust else min(times)
-    pool = [k for k in range(2) if plans[pick, k][1]] or [0, 1]
+    pick = max(robust) if robust else min(T for T, _ in plans)
+    pool = [k for k in range(2) if (pick, k) in plans and plans[pick, k][1]] or [
+        k for k in range(2) if (pick, k) in plans]
     k = min(pool, key=lambda k: plans[pick, k][0]["cost"] * (1.0 + 1e-4 * k))
     # Near a capture boundary or a cost tie float32 may decide the other way: skip those.
     edges = [p[3] for p in plans.values()]
@@ -432,9 +441,12 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
     assert float(swing[i]) == pytest.approx(pick, abs=1e-6), i
     assert int(stance[i]) == k, i
     np.testing.assert_allclose(np.asarray(footstep[i]), plans[pick, k][0]["footstep"], atol=2e-3)
+    assert np.all(np.abs(np.asarray(footstep[i]) - np.asarray(feet[1 - k])) <= speed * pick + 1e-5)
     checked += 1
     fast += pick < 0.5
-  assert checked > 100 and 10 < fast < checked, (checked, fast)
+    cut += bool(np.any(np.abs(np.asarray(footstep[i]) - np.asarray(feet[1 - k]))
+                       > speed * pick - 1e-3))
+  assert checked > 100 and 10 < fast < checked and cut > 5, (checked, fast, cut)
 
 
 def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
@@ -474,6 +486,9 @@ def test_bad_rollout_input():
   for times in ([0.3, 0.6], [0.4, 0.3], [0.0, 0.5], []):
     with pytest.raises(ValueError, match="swing_times: expected ascending times in"):
       controller.check_params(PARAMS._replace(swing_times=jnp.array(times)))
+  for speed in (0.0, -1.0, float("nan"), [1.0, 2.0]):
+    with pytest.raises(ValueError, match="swing_speed: expected one speed > 0"):
+      controller.check_params(PARAMS._replace(swing_speed=jnp.array(speed)))
   with pytest.raises(ValueError, match="foot"):
     envs.make("lip", foot=((0.0, 0.0), (0.1, 0.0), (0.2, 0.0)))
   with pytest.raises(ValueError, match="mass"):
