@@ -1,9 +1,10 @@
-"""The controller's config: the paper's defaults, by name, and their conversion.
+"""The controller's config: the defaults, by name, and their conversion.
 
 `ControllerConfig` holds every `controller.ControllerParams` field as plain
 JSON values (numbers and lists of numbers, the PI gains and the DOB as
 objects), with the defaults of `controller.default_params` (the paper's
 gains, weights and trigger; the rest ours), so the values are written once.
+The paper's fixed swing is `{"swing_min": null, "swing_speed": null}`.
 The subcommands' configs (`capture.CaptureConfig`, `simulate.SimulateConfig`)
 extend it, so the same keys mean the same thing everywhere, and `--config
 FILE.json` and `--gains FILE` set them. `to_params` converts and validates
@@ -29,7 +30,7 @@ def _plain(x):
   return [float(str(v)) for v in a]
 
 
-_PAPER = controller.default_params(jnp.float32)
+_DEFAULTS = controller.default_params(jnp.float32)
 
 
 def _tree(t):
@@ -39,27 +40,28 @@ def _tree(t):
 @dataclasses.dataclass
 class ControllerConfig:
   """The controller's keys (units and meaning as the `ControllerParams` fields)."""
-  gains: dict = dataclasses.field(default_factory=lambda: _tree(_PAPER.gains))
+  gains: dict = dataclasses.field(default_factory=lambda: _tree(_DEFAULTS.gains))
   # k_xi (3,) 1/s, k_int (3,) 1/s², integral_limit (3,) m·s (Eq. 5)
-  dob: dict = dataclasses.field(default_factory=lambda: _tree(_PAPER.dob))
+  dob: dict = dataclasses.field(default_factory=lambda: _tree(_DEFAULTS.dob))
   # cutoff Hz, deadband (3,) N, k_d (3,) (Eq. 7-9)
-  Q: tuple = tuple(_plain(_PAPER.Q))           # Eq. 12 weights, per axis
-  R: tuple = tuple(_plain(_PAPER.R))
-  C: tuple = tuple(_plain(_PAPER.C))
-  trigger_margin: float = _plain(_PAPER.trigger_margin)  # m, DCM outside the support polygon
-  step_min: tuple = tuple(_plain(_PAPER.step_min))  # m, footstep − stance, right foot as stance
-  step_max: tuple = tuple(_plain(_PAPER.step_max))
-  swing: float = _plain(_PAPER.timing.swing)                  # s
-  double_support: float = _plain(_PAPER.timing.double_support)  # s
-  final_double_support: float = _plain(_PAPER.timing.final_double_support)  # s
-  swing_min: float | None = None  # s, the shortest swing a step may take (ours;
-                                  #   `controller.begin_step`); None: swing, the paper's timing
-  swing_speed: float | None = None  # m/s, the swing foot's most mean speed, lift-off to
-                                    #   footstep, per axis (ours; `controller.reach_bounds`);
-                                    #   None: no limit, the paper's step box alone
-  preview: float = _plain(_PAPER.preview)            # share of the DOB estimate the QP previews
-  plan_margin: float = _plain(_PAPER.plan_margin)    # m, CMP box headroom left by the QP
-  replan_until: float = _plain(_PAPER.replan_until)  # s of a swing left when replanning stops
+  Q: tuple = tuple(_plain(_DEFAULTS.Q))           # Eq. 12 weights, per axis
+  R: tuple = tuple(_plain(_DEFAULTS.R))
+  C: tuple = tuple(_plain(_DEFAULTS.C))
+  trigger_margin: float = _plain(_DEFAULTS.trigger_margin)  # m, DCM outside the support polygon
+  step_min: tuple = tuple(_plain(_DEFAULTS.step_min))  # m, footstep − stance, right foot as stance
+  step_max: tuple = tuple(_plain(_DEFAULTS.step_max))
+  swing: float = _plain(_DEFAULTS.timing.swing)                  # s
+  double_support: float = _plain(_DEFAULTS.timing.double_support)  # s
+  final_double_support: float = _plain(_DEFAULTS.timing.final_double_support)  # s
+  swing_min: float | None = _plain(_DEFAULTS.swing_times[0])
+  # s, the shortest swing a step may take (ours; `controller.begin_step`); None: swing,
+  # the paper's fixed timing
+  swing_speed: float | None = _plain(_DEFAULTS.swing_speed)
+  # m/s, the swing foot's most mean speed, lift-off to footstep, per axis (ours;
+  # `controller.reach_bounds`); None: no limit, the paper's step box alone
+  preview: float = _plain(_DEFAULTS.preview)            # share of the DOB estimate the QP previews
+  plan_margin: float = _plain(_DEFAULTS.plan_margin)    # m, CMP box headroom left by the QP
+  replan_until: float = _plain(_DEFAULTS.replan_until)  # s of a swing left when replanning stops
   max_steps: int = 2                                 # steps a rollout may take
   step_choice: str = "capture"  # of the two plans: "capture", one that captures the DCM
                                 #   before a cheaper one (ours); "cost", the cheaper (the

@@ -52,10 +52,11 @@ class ControllerParams(NamedTuple):
   trigger_margin: jax.Array  # () m
   timing: trajectory.StepTiming  # swing, double support, final double support, s
   swing_times: jax.Array     # (K,) s, ascending: the swing times a step may take (ours;
-                             #   `begin_step`); (timing.swing,), the default: the paper's
+                             #   `begin_step`; default 0.3, 0.4, 0.5); (timing.swing,): the
+                             #   paper's fixed swing
   swing_speed: jax.Array     # () m/s: the swing foot's mean speed from lift-off to the
-                             #   footstep at most this, per axis (ours; `reach_bounds`);
-                             #   inf, the default: no limit (the paper's)
+                             #   footstep at most this, per axis (ours; `reach_bounds`;
+                             #   default 2); inf: no limit, the paper's step box alone
   preview: jax.Array         # () share of the DOB's disturbance estimate the QP assumes lasts
                              #   the swing: ξ0 + preview·l̇_d/(mω²) (0: the paper's QP)
   plan_margin: jax.Array     # () m: the QP plans with the CMP box shrunk by this, leaving
@@ -70,15 +71,16 @@ class ControllerParams(NamedTuple):
 
 
 def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
-  """The paper's gains, weights and trigger; step limits, the DOB cutoff, `preview`
-  (off) and `plan_margin` are ours."""
+  """The paper's gains, weights, trigger and phase durations; step limits, step timing
+  (`swing_times`, `swing_speed`), the DOB cutoff, `preview` (off) and `plan_margin` are
+  ours. The paper's fixed swing: swing_times=[timing.swing], swing_speed=inf."""
   f = lambda x: jnp.asarray(x, dtype)
   params = ControllerParams(
       gains=tracking.paper_pi_gains(dtype), dob=tracking.paper_dob_params(dtype),
       Q=f([0.001, 0.001]), R=f([5.0, 0.3]), C=f([0.1, 0.1]),
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
-      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_times=f([0.5]),
-      swing_speed=f(jnp.inf), preview=f(0.0),
+      timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_times=f([0.3, 0.4, 0.5]),
+      swing_speed=f(2.0), preview=f(0.0),
       plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 

@@ -180,8 +180,10 @@ def run_step(name: str, out_dir: str, video: str | None = None,
   from dcmjax import simulate
   from envs.humanoid import model as humanoid_model
 
+  # The paper's controller: its fixed 0.5 s swing and step box (not dcmjax's default
+  # step timing), as in the paper's simulations.
   config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
-                                   horizon=HORIZON)
+                                   horizon=HORIZON, swing_min=None, swing_speed=None)
   if gains is not None:
     config = config_lib.with_gains(config, gains)
   outcome, series = simulate.run(config, out_dir, video)

@@ -14,14 +14,16 @@ from envs.humanoid import plant as humanoid_plant
 
 REACH = {"Q": (0.001, 0.001), "R": (0.001, 0.001), "C": (10.0, 10.0)}
 DCM_GRID = dict(space="dcm", directions=8, offset=(0.0, 0.4, 41), horizon=3.0, max_steps=1)
+PAPER_SWING = dict(swing_min=None, swing_speed=None)  # the paper's fixed swing, step box alone
 
 
 @pytest.fixture(scope="module")
 def dcm_maps(tmp_path_factory):
-  """The Koolen setting with weights for reach, and with the paper's weights (one compile)."""
+  """The Koolen setting with weights for reach, and with the paper's weights (one compile);
+  the paper's fixed swing."""
   out = tmp_path_factory.mktemp("dcm")
-  reach = capture.CaptureConfig(**DCM_GRID, **REACH)
-  paper = capture.CaptureConfig(**DCM_GRID)
+  reach = capture.CaptureConfig(**DCM_GRID, **REACH, **PAPER_SWING)
+  paper = capture.CaptureConfig(**DCM_GRID, **PAPER_SWING)
   return (capture.run(reach, str(out / "reach.npz"), progress=False),
           capture.run(paper, str(out / "paper.npz"), progress=False), out)
 
@@ -32,7 +34,8 @@ def test_shorter_swings_fill_the_larger_one_step_region(dcm_maps, tmp_path):
   step helps, the 0-step one elsewhere) and stays inside it; the steps beyond the 0.5 s
   region are the faster ones."""
   reach = dcm_maps[0]
-  fast = capture.run(capture.CaptureConfig(**DCM_GRID, **REACH, swing_min=0.3),
+  fast = capture.run(capture.CaptureConfig(**DCM_GRID, **REACH, swing_min=0.3,
+                                           swing_speed=None),
                      str(tmp_path / "fast.npz"), progress=False)
   bound, slow = fast["analytic_offset"], reach["analytic_offset"]
   helps = slow > reach["analytic_zero_step"] + 1e-9
@@ -215,7 +218,7 @@ def test_gains_file_sets_the_config_keys(tmp_path):
     ({"swing": 0.4, "swing_min": 0.45}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing_min": 0.0}, "swing_min"),
     ({"swing_speed": 0}, "swing_speed: expected a speed > 0 m/s or null"),
-    ({"swing_speed": "fast"}, "swing_speed: expected null or a finite number"),
+    ({"swing_speed": "fast"}, "swing_speed: expected"),
 ])
 def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
   path = tmp_path / "c.json"

@@ -11,6 +11,9 @@ from envs import lip, push  # noqa: F401
 
 PLANT = envs.make("lip")
 PARAMS = controller.default_params()
+# The paper's fixed 0.5 s swing and step box alone (`{"swing_min": null, "swing_speed": null}`).
+PAPER_SWING = PARAMS._replace(swing_times=PARAMS.timing.swing[None],
+                              swing_speed=jnp.asarray(jnp.inf, jnp.float32))
 
 
 def stack(scenarios):
@@ -234,7 +237,7 @@ def test_lateral_push_picks_the_inward_right_step():
   Like THOR, which limits angular momentum, a small CMP box and no DOB make it step.
   """
   plant = envs.make("lip", cmp_offset_max=(0.02, 0.02))
-  params = PARAMS._replace(dob=PARAMS.dob._replace(k_d=jnp.zeros(3, jnp.float32)))
+  params = PAPER_SWING._replace(dob=PARAMS.dob._replace(k_d=jnp.zeros(3, jnp.float32)))
   both = push.make_schedule([120.0, 110.0], [0.0, np.pi / 2], [0.1, 0.1], [0.25, 0.25])
   out, _ = rollout.rollout(plant, params, stack([types.quiet_stance(both)]), 4.0)
   assert bool(out.recovered[0])
@@ -309,7 +312,7 @@ def test_step_choice_takes_a_capturing_plan_first():
   corners each moved by the corners of the CMP box grown by the trigger margin, a
   Minkowski sum), and `begin_step`'s choice against the rule (capture first, then
   cost; "cost": the cheaper) over random DCM states on the humanoid-sized foot and a
-  1 cm box, where both rules' plans are computed."""
+  1 cm box, where both rules' plans are computed (the paper's fixed swing: two plans)."""
   from scipy.spatial import Delaunay
 
   from dcmjax import config as config_lib
@@ -331,7 +334,7 @@ def test_step_choice_takes_a_capturing_plan_first():
     return plans, captured, chosen.stance
 
   run = jax.jit(jax.vmap(choose, (None, 0, 0)))
-  plans, captured, stance = run(PARAMS, xi, v)
+  plans, captured, stance = run(PAPER_SWING, xi, v)
   grow = float(robot.cmp_offset_max[0] + PARAMS.trigger_margin)
   box = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * grow
   checked = 0
@@ -352,7 +355,8 @@ def test_step_choice_takes_a_capturing_plan_first():
   pool = np.where((ok & np.asarray(captured)).any(1, keepdims=True), ok & np.asarray(captured), ok)
   np.testing.assert_array_equal(np.asarray(stance)[ok.any(1)],
                                 np.argmin(np.where(pool, cost, np.inf), 1)[ok.any(1)])
-  cheaper = config_lib.to_params(config_lib.ControllerConfig(step_choice="cost"))
+  cheaper = config_lib.to_params(config_lib.ControllerConfig(step_choice="cost", swing_min=None,
+                                                             swing_speed=None))
   _, _, stance_cost = run(cheaper, xi, v)
   np.testing.assert_array_equal(np.asarray(stance_cost)[ok.any(1)], np.argmin(cost, 1)[ok.any(1)])
   with pytest.raises(ValueError, match="step_choice"):
