@@ -453,6 +453,44 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
   assert checked > 100 and 10 < fast < checked and cut > 5, (checked, fast, cut)
 
 
+def test_reach_bounds_are_the_step_box_cut_to_the_swing_foot():
+  """`reach_bounds` against membership tested point by point: a footstep is allowed iff it
+  lies in the step box about the stance foot and within swing_speed·T of the lift-off
+  point on each axis; where the two boxes miss, `meet` is false and the bounds stay a
+  point of the step box."""
+  rng = np.random.default_rng(5)
+  n = 400
+  robot, feet, zero = PLANT.robot, jnp.array([[0.0, -0.076], [0.0, 0.076]]), jnp.zeros(2)
+  obs = _double_stance(robot, feet, zero, zero)
+  one = controller.problems(robot, PARAMS, controller.init(robot, PARAMS, obs, False, 0, 2), obs)
+  problem = jax.tree.map(lambda x: jnp.broadcast_to(x[0], (n,) + x.shape[1:]), one)
+  stance = jnp.asarray(rng.uniform(-0.3, 0.3, (n, 2)), jnp.float32)
+  lift = stance + jnp.asarray(rng.uniform(-1.0, 1.0, (n, 2)), jnp.float32)
+  speed = jnp.asarray(rng.uniform(0.3, 3.0, n), jnp.float32)
+  swing = jnp.asarray(rng.uniform(0.2, 0.6, n), jnp.float32)
+  cut, meet = jax.jit(jax.vmap(controller.reach_bounds))(problem._replace(stance=stance), lift,
+                                                          speed, swing)
+  lo, hi = np.asarray(problem.step_min), np.asarray(problem.step_max)
+  grid = np.stack(np.meshgrid(np.linspace(-1.2, 1.2, 97), np.linspace(-1.2, 1.2, 97)), -1)
+  grid = grid.reshape(-1, 2)
+  met = 0
+  for i in range(n):
+    reach = float(speed[i] * swing[i])
+    inside = (np.all((grid >= lo[i]) & (grid <= hi[i]), 1)
+              & np.all(np.abs(grid - (np.asarray(lift[i]) - np.asarray(stance[i]))) <= reach, 1))
+    a, b = np.asarray(cut.step_min[i]), np.asarray(cut.step_max[i])
+    assert np.all(a <= b) and np.all(a >= lo[i] - 1e-6) and np.all(b <= hi[i] + 1e-6)
+    if bool(meet[i]):
+      met += 1
+      mine = np.all((grid >= a - 1e-6) & (grid <= b + 1e-6), 1)
+      # Grid points within float rounding of an edge may differ; none further.
+      margin = np.min(np.abs(np.concatenate([grid - a, grid - b], 1)), 1)
+      assert np.all((mine == inside) | (margin < 1e-5)), i
+    else:
+      assert not inside.any(), i
+  assert 50 < met < n - 50, met
+
+
 def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
   scen = pushes([0.0, 900.0], [0.0, 1.0], duration=0.5)
   scen = scen._replace(com_vel=scen.com_vel.at[0].set(jnp.nan))
