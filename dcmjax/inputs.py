@@ -18,7 +18,8 @@ and no written result is lost.
       may take, and keys an object may have beyond its default's;
     where the default is None: null or a value of the annotation's other type
       (`bool | None`: a boolean; `tuple[float, float] | None`: two numbers;
-      `tuple[tuple[float, float], ...] | None`: a non-empty list of pairs).
+      `tuple[tuple[float, float], ...] | None`: a non-empty list of pairs);
+    null also where the annotation allows None (`float | None = 0.3`).
 - `read_json(path, flag)`: a JSON file; non-UTF-8 text or invalid JSON named.
 - `check_output(path, flag)`: a file, or a folder made with its parents, that
   can be written; `check_figure`, `check_video`: and of a format that can be.
@@ -123,12 +124,15 @@ def _is_number(x) -> bool:
   return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _checked(where, name, value, template, *, variable=False, nested=False, alternatives=None):
+def _checked(where, name, value, template, *, variable=False, nested=False, alternatives=None,
+             nullable=False):
   """`value` checked against `template` (see the module docstring); lists become tuples,
-  objects are kept as they are. ValueError `{where}{name}: expected …, got …`."""
+  objects are kept as they are. ValueError `{where}{name}: expected …, got …` (`expected
+  null or …` where `nullable`)."""
   alternatives = alternatives or {}
   expected = lambda: _describe(template, variable, nested)
-  fail = lambda what: ValueError(f"{where}{name}: expected {what}, got {_show(value)}")
+  fail = lambda what: ValueError(f"{where}{name}: expected {'null or ' if nullable else ''}"
+                                 f"{what}, got {_show(value)}")
   if isinstance(template, bool):
     if not isinstance(value, bool):
       raise fail(expected())
@@ -249,6 +253,9 @@ def load_config(cls, path: str | None = None, overrides: dict | None = None,
           field.default_factory()
       if default is None:
         out[name] = _typed(where, name, value, hints[name])
+      elif type(None) in typing.get_args(hints[name]):  # X | None, its default an X
+        out[name] = None if value is None else _checked(
+            where, name, value, default, variable=name in variable, nullable=True)
       else:
         out[name] = _checked(where, name, value, default, variable=name in variable,
                              alternatives=alternatives)

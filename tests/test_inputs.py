@@ -44,6 +44,8 @@ DOB = {"cutoff": 5.0, "deadband": [3.0, 5.0, 20.0], "k_d": [1.0, 1.0, 0.7]}
     ('{"model": 1}', "model: expected a string, got 1"),
     ('{"backend": 3}', "backend: expected null or a string, got 3"),
     ('{"replan": "yes"}', 'replan: expected null or a boolean, got "yes"'),
+    ('{"swing_min": "fast"}', 'swing_min: expected null or a finite number, got "fast"'),
+    ('{"swing_speed": 1e999}', "swing_speed: expected null or a finite number, got Infinity"),
     ('{"gains": [1]}', "gains: expected an object with keys k_xi, k_int, integral_limit, got [1]"),
     ('{"gains": {"k_xi": [2, 2, 7.5]}}', "gains: missing k_int, integral_limit (expected an "
      "object with keys k_xi, k_int, integral_limit)"),
@@ -107,6 +109,9 @@ def test_saved_configs_load_back_unchanged(tmp_path):
   loaded = inputs.load_config(simulate.SimulateConfig, path, {"horizon": 2.0})
   assert loaded.pushes == ((100, 0, 0.1, 0.25),) and loaded.ldot_noise == 1
   assert loaded.horizon == 2.0 and loaded.dt is None
+  path = _write(tmp_path, '{"swing_min": null, "swing_speed": null}')  # the paper's swing
+  loaded = inputs.load_config(capture.CaptureConfig, path, {})
+  assert loaded.swing_min is None and loaded.swing_speed is None
 
 
 @pytest.mark.parametrize("content, message", [
