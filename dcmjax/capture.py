@@ -18,8 +18,9 @@ The .npz schema (a contract):
   reason (int, index into reason_names), fall_time, time_to_rest,
     peak_dcm_error, steps, step_foot (…, S), step_pos (…, S, 2), step_lift
     (…, S), step_time (…, S): the full `rollout.Outcome`;
-  analytic_offset (n_dir,): the 1-step bound (dcm space; at the shortest swing
-    a step may take, `swing_min`; the 0-step bound is analytic_zero_step);
+  analytic_offset (n_dir,): the 1-step bound (dcm space; the union over the swing
+    times a step may take, each with its step box cut to the swing foot's reach,
+    `swing_speed`; the 0-step bound is analytic_zero_step);
     push space: analytic_zero_step_magnitude, the largest push held without a
     step (N);
   config: JSON, everything needed to rerun (`CaptureConfig`).

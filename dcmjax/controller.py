@@ -157,8 +157,9 @@ def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, sta
       tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype),
       params.timing.swing, traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
       jnp.asarray(step_now), jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
-      obs.feet[1 - stance], jnp.full((max_steps,), -1, jnp.int32), jnp.zeros((max_steps, 2), dtype),
-      jnp.zeros((max_steps,), dtype), jnp.zeros((max_steps,), dtype), obs.com)
+      obs.feet[1 - stance], jnp.full((max_steps,), -1, jnp.int32),
+      jnp.zeros((max_steps, 2), dtype), jnp.zeros((max_steps,), dtype),
+      jnp.zeros((max_steps,), dtype), obs.com)
 
 
 def problems(robot: Robot, params: ControllerParams, state: ControllerState,
@@ -250,7 +251,7 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   (e^{ωT} − 1)·l̇_d/(mω²); where none does, the shortest, whose plans may use
   the box. (A plan at the edge of a swing time's capture region, held by the
   box, fails under small tracking errors.) With the one time `timing.swing`
-  (the default) it is the paper's fixed swing, and two QPs are solved.
+  it is the paper's fixed swing, and two QPs are solved.
 
   The foot, among that swing time's plans (`capture_first` 1, the default):
   of the converged plans, those that capture the DCM (`captures` with the
@@ -260,8 +261,8 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   `capture_first` 0 it is the cheaper converged plan, the paper's rule.
 
   Every plan's footstep is where the swing foot gets from where it is in that
-  swing time at `swing_speed` (`reach_bounds`; inf, the default: the step box
-  alone); a swing time whose reach misses the step box has no plan.
+  swing time at `swing_speed` (`reach_bounds`; inf: the step box alone, the
+  paper's); a swing time whose reach misses the step box has no plan.
 
   Only called where `needs_step`; with no converged plan it sets `no_plan`,
   past max_steps `over_limit`, and the state goes on as before.

@@ -7,7 +7,7 @@ and the controller's parameters. `dcmjax.rollout` scans it over a horizon,
 `Record`. One control step:
 
   1. `controller.needs_step` for every robot; `controller.begin_step` (the
-     two step QPs) where a step starts, by `dispatch`; with `replan`,
+     step QPs) where a step starts, by `dispatch`; with `replan`,
      `controller.replan_step` likewise during a swing;
   2. `controller.finish`: the PI law with the DOB, the command;
   3. the plant's step; its realised momentum rate becomes the DOB's l̇_a
