@@ -21,3 +21,7 @@ def test_the_api_tour_runs_as_written(capsys):
     exec(compile(code, str(README) + ":API tour", "exec"), {"__name__": "__tour__"})
   printed = capsys.readouterr().out
   assert printed.strip(), "the tour prints its results"
+  # The closed loop's outcome is the one its comment states.
+  stated = re.search(r"print\(outcome\.recovered, outcome\.steps\)\s*# (.*)", code).group(1)
+  last = re.sub(r"\s+", " ", printed.strip().splitlines()[-1]).replace("[ ", "[")
+  assert last == stated.strip(), (last, stated)
