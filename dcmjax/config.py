@@ -94,14 +94,8 @@ def swing_times(config: ControllerConfig) -> list:
 
 
 def swing_speed(config: ControllerConfig) -> float:
-  """`swing_speed`, m/s (inf where None: no limit); ValueError naming it."""
-  if config.swing_speed is None:
-    return math.inf
-  value = config.swing_speed
-  if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-      math.isfinite(value) and value > 0):
-    raise ValueError(f"swing_speed: expected a speed > 0 m/s or null, got {value!r}")
-  return float(value)
+  """`swing_speed`, m/s; inf where None (no limit). `to_params` checks it."""
+  return math.inf if config.swing_speed is None else config.swing_speed
 
 
 CONTROLLER_KEYS = tuple(f.name for f in dataclasses.fields(ControllerConfig))

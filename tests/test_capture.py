@@ -217,7 +217,7 @@ def test_gains_file_sets_the_config_keys(tmp_path):
     ({"swing_min": 0.6}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing": 0.4, "swing_min": 0.45}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing_min": 0.0}, "swing_min"),
-    ({"swing_speed": 0}, "swing_speed: expected a speed > 0 m/s or null"),
+    ({"swing_speed": 0}, "swing_speed: expected one speed > 0 m/s"),
     ({"swing_speed": "fast"}, "swing_speed: expected null or a finite number"),
 ])
 def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
