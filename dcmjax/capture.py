@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from dcmjax import capturability, dcm, inputs, polygon, rollout
+from dcmjax import capturability, controller, dcm, inputs, polygon, rollout
 from dcmjax import config as config_lib
 from dcmjax.types import Scenario, quiet_stance
 from envs import push as push_lib
@@ -435,7 +435,7 @@ def analytic(config: CaptureConfig, directions):
   corners = np.asarray(config.corners, float)
   if config.space == "dcm":
     # C1 of each swing time, its step box cut to the swing foot's reach from the other
-    # foot (`controller.reach_bounds`); a step may take any of them, so C1 is their union.
+    # foot (`controller.reach_box`); a step may take any of them, so C1 is their union.
     # Each is convex and holds C0 ∋ stance, so along a ray the union's bound is the largest.
     lift = np.asarray(config.other_foot_corners, float).mean(0) - corners.mean(0)
     speed = config_lib.swing_speed(config)
@@ -445,9 +445,10 @@ def analytic(config: CaptureConfig, directions):
                                       config.step_max, config.omega, config.swing)[0]
     d1 = d0
     for swing in config_lib.swing_times(config):
-      lo = np.maximum(config.step_min, lift - speed * swing)
-      hi = np.minimum(config.step_max, lift + speed * swing)
-      if np.all(lo <= hi):
+      lo, hi, meet = (np.asarray(x, float) for x in controller.reach_box(
+          np.asarray(config.step_min, float), np.asarray(config.step_max, float), lift, speed,
+          swing))
+      if meet:
         d1 = np.maximum(d1, capturability.capture_bounds(
             directions, corners, config.stance, config.cmp_offset_max, lo, hi, config.omega,
             swing)[1])

@@ -186,18 +186,25 @@ def problems(robot: Robot, params: ControllerParams, state: ControllerState,
       Q=two(params.Q), R=two(params.R), C=two(params.C))
 
 
-def reach_bounds(problem: step.StepProblem, lift_pos, swing_speed, swing):
-  """`problem` with its footstep bounds cut to where the swing foot, from `lift_pos` (2,)
-  m at lift-off, gets in the swing time `swing` (s) at a mean speed of `swing_speed` (m/s)
-  per axis (ours): |footstep − lift_pos| ≤ swing_speed·swing, a box, so the bounds stay
-  a box. Broadcasts over a leading axis. Returns (problem, () bool: the two boxes meet;
-  where they don't, the bounds are a point of the stance box and the plan is not taken).
-  """
-  rel = lift_pos - problem.stance
+def reach_box(step_min, step_max, lift, swing_speed, swing):
+  """The footstep − stance bounds (lo, hi), each (..., 2) m, where the swing foot, at
+  `lift` (..., 2) m from the stance foot at lift-off, gets in the swing time `swing` (s)
+  at a mean speed of `swing_speed` (m/s) per axis (ours): the step box [step_min,
+  step_max] and |footstep − lift-off| ≤ swing_speed·swing, two boxes, so a box; and
+  (...,) bool, whether the two meet (lo ≤ hi)."""
   reach = swing_speed * jnp.asarray(swing)[..., None]
-  lo = jnp.maximum(problem.step_min, rel - reach)
-  hi = jnp.minimum(problem.step_max, rel + reach)
-  meet = jnp.all(lo <= hi, axis=-1)
+  lo = jnp.maximum(step_min, lift - reach)
+  hi = jnp.minimum(step_max, lift + reach)
+  return lo, hi, jnp.all(lo <= hi, axis=-1)
+
+
+def reach_bounds(problem: step.StepProblem, lift_pos, swing_speed, swing):
+  """`problem` with its footstep bounds cut to `reach_box`, for the swing foot at
+  `lift_pos` (2,) m at lift-off. Broadcasts over a leading axis. Returns (problem, () bool:
+  the two boxes meet; where they don't, the bounds are a point of the step box and the
+  plan is not taken)."""
+  lo, hi, meet = reach_box(problem.step_min, problem.step_max, lift_pos - problem.stance,
+                           swing_speed, swing)
   lo = jnp.minimum(lo, problem.step_max)
   return problem._replace(step_min=lo, step_max=jnp.maximum(hi, lo)), meet
 
@@ -218,10 +225,9 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   xi = dcm.dcm(obs.com, obs.com_vel, observed_omega(obs)[0])[:2]
   support = support_polygon(robot.foot, obs.feet, obs.contact)
   margin = params.trigger_margin
-  outside = jnp.where(state.stepping,
-                      polygon.box_distance(xi, support, robot.cmp_offset_max + margin) > 0,
-                      (polygon.signed_distance(xi, support) > margin)
-                      | (polygon.box_distance(xi, support, robot.cmp_offset_max) > 0))
+  grown = robot.cmp_offset_max + jnp.where(state.stepping, margin, 0.0)
+  outside = (polygon.box_distance(xi, support, grown) > 0) | (
+      ~state.stepping & (polygon.signed_distance(xi, support) > margin))
   # No new step during a swing, whatever the contact sensing says (a humanoid's
   # swing foot leaves the ground a few control steps after lift-off is commanded).
   swinging = state.stepping & (obs.t - state.start < state.swing)
