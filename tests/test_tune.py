@@ -64,7 +64,9 @@ def test_the_loop_matches_rollout(problem64):
   for name, t in zip(terms._fields, terms):
     assert np.all(np.isfinite(np.asarray(t))), name
   assert float(terms.step[HELD]) == 0.0 and float(terms.step[STEPS]) > 0.01
-  assert float(terms.fall[FALLS]) > 100 * float(terms.fall[STEPS])
+  # The capture margin: about 0 where the robot ends within P ⊕ B, the DCM's distance
+  # beyond it (frozen at the fall) where it falls.
+  assert float(terms.capture[HELD]) < 1e-3 and float(terms.capture[FALLS]) > 0.5
 
 
 def test_gradient_matches_central_differences(problem64):
@@ -133,13 +135,21 @@ def test_unknown_model():
 
 
 def test_cma_es_and_random_search_on_a_quadratic():
+  """evosax's CMA-ES through `cma_es` (the box scaling, the penalty, the budget) finds the
+  minimum of an ill-conditioned quadratic; random search keeps its first point."""
   lo, hi = -np.ones(6), np.ones(6)
   target = np.linspace(-0.5, 0.6, 6)
   f = lambda x: float(np.sum((np.arange(1, 7) * (x - target)) ** 2))
-  theta, losses, _ = tune.cma_es(f, lo, hi, np.zeros(6), 600, seed=1)
-  assert len(losses) <= 600 and min(losses) < 1e-4
+  theta, losses, _, points = tune.cma_es(f, lo, hi, np.zeros(6), 601, seed=1)
+  assert len(losses) == len(points) == 601 and losses[0] == f(np.zeros(6))
+  assert min(losses) < 1e-4
   np.testing.assert_allclose(theta, target, atol=0.01)
-  theta, losses, _ = tune.random_search(f, lo, hi, np.zeros(6), 200, seed=1)
+  assert np.all(np.asarray(points) >= lo) and np.all(np.asarray(points) <= hi)
+  # A minimum on the box's face: the penalty keeps the candidates evaluated inside.
+  edge = lambda x: float(np.sum((x - 1.5) ** 2))
+  theta, losses, _, _ = tune.cma_es(edge, lo, hi, np.zeros(6), 300, seed=2)
+  np.testing.assert_allclose(theta, hi, atol=0.02)
+  theta, losses, _, _ = tune.random_search(f, lo, hi, np.zeros(6), 200, seed=1)
   assert losses[0] == f(np.zeros(6)) and min(losses) < losses[0]
 
 
@@ -171,8 +181,8 @@ def test_fit_lowers_the_loss_and_keeps_the_bounds():
 
 def test_run_writes_gains_and_results(tmp_path):
   out = str(tmp_path / "tune")
-  tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=2,
-           progress=False)
+  tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=9,
+           seeds=(0, 1), directions=3, magnitudes=(50.0, 600.0), progress=False)
   for name in ("gains.json", "result.json", "loss.png", "compare.png"):
     assert os.path.getsize(os.path.join(out, name)) > 0, name
   with open(os.path.join(out, "result.json")) as f:
@@ -182,8 +192,20 @@ def test_run_writes_gains_and_results(tmp_path):
     assert np.isfinite(saved[key]), key
   # θ0, the 6-point trigger-margin scan and 2 steps: 9 batches of 3.
   assert saved["rollouts"] == 27 and saved["train_final"] <= saved["train_initial"]
-  assert set(saved["heldout"]) == {"paper", "tuned"}
-  assert "rms_dcm_error_m" in saved["heldout"]["tuned"]
+  held = saved["heldout_map"]
+  assert held["directions"] == 3 and held["magnitudes_N"] == [50.0, 600.0]
+  assert len(held["onsets_s"]) == len(held["durations_s"]) == 6
+  for name in ("paper", "tuned"):
+    assert set(held[name]) == {"recovered", "rms_dcm_error_m", "falls"}
+    # 50 N is held, 600 N falls, in every direction.
+    assert held[name]["recovered"] == 0.5 and held[name]["falls"] == 3
+  c = saved["comparison"]
+  assert c["target"] == "CMA-ES's best held-out value" and c["seeds"] == [0, 1]
+  for key in ("gradient", "cmaes", "random"):
+    assert len(c[f"{key}_rollouts_to_target"]) == 2
+  # CMA-ES reaches its own best, within its budget of 9 evaluations of 3 rollouts.
+  assert all(3 <= r <= 27 for r in c["cmaes_rollouts_to_target"])
+  assert c["budget_rollouts"] == 27
   with open(os.path.join(out, "gains.json")) as f:
     gains = json.load(f)
   assert set(gains) == {"gains", "dob", "Q", "R", "C", "trigger_margin"}
@@ -258,3 +280,18 @@ def test_bad_tuning_input():
     loss(params0._replace(Q=jnp.ones(3)))
   with pytest.raises(ValueError, match="steps"):
     tune.fit(problem, params0, steps=0)
+
+
+def test_the_loss_ranks_gains_as_the_held_out_map_does():
+  """Spearman's ρ between −loss on the training pushes and the share of the held-out map
+  recovered, over gain sets scattered about the paper's (a small map here; the docs give
+  the full one's)."""
+  r = tune.surrogate_ranking("lip", samples=10, n=16, directions=6,
+                             magnitudes=(150.0, 250.0, 350.0))
+  assert len(r["recovered"]) == 10 and len(set(r["recovered"])) >= 4
+  print(r["spearman_loss"], r["spearman_capture"], r["recovered"])
+  assert r["spearman_capture"] >= 0.45 and r["spearman_loss"] >= 0.45  # 0.56, 0.62 here
+  assert tune.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+  assert tune.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+  with pytest.raises(ValueError, match="samples"):
+    tune.surrogate_ranking("lip", samples=2)

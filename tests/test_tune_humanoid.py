@@ -133,8 +133,8 @@ def test_no_nan_where_a_rollout_falls(standing):
     assert np.all(np.isfinite(np.asarray(t))), name
   flat = np.asarray(ravel_pytree(grad)[0], float)
   assert np.all(np.isfinite(flat)) and np.count_nonzero(flat) >= 10
-  # The fall dominates: its surrogate term is far above the standing push's.
-  assert float(terms.fall[0]) > 1e3 * float(terms.fall[1])
+  # The fall dominates: its capture margin is far above the standing push's.
+  assert float(terms.capture[0]) > 1e3 * float(terms.capture[1])
 
 
 @SLOW
@@ -142,7 +142,7 @@ def test_run_writes_gains_results_and_the_check(tmp_path, standing):
   out = str(tmp_path / "tune")
   # x64 is on (conftest): the humanoid's parts run in float32 all the same.
   result = tune.run("humanoid", out, steps=1, n=2, horizon=HORIZON, progress=False,
-                    check_n=2, check_horizon={"humanoid": 0.5})
+                    directions=2, magnitudes=(50.0,), check_horizon={"humanoid": 0.5})
   for name in ("gains.json", "result.json", "loss.png"):
     assert os.path.getsize(os.path.join(out, name)) > 0, name
   with open(os.path.join(out, "result.json")) as f:
@@ -153,13 +153,13 @@ def test_run_writes_gains_results_and_the_check(tmp_path, standing):
   # θ0, the 6-point trigger-margin scan and 1 step: 8 batches of 2.
   assert saved["rollouts"] == 16 and saved["train_final"] <= saved["train_initial"]
   check = saved["check"]["humanoid"]
-  assert check["horizon_s"] == 0.5 and check["capture_grid"]["pushes"] == 48
+  assert check["horizon_s"] == 0.5 and check["heldout_map"]["directions"] == 2
   for name in ("paper", "tuned"):
-    for key in ("capture_area", "rms_dcm_error_m", "falls"):
+    for key in ("recovered", "rms_dcm_error_m", "falls"):
       assert np.isfinite(check[name][key]), (name, key)
-    assert 0.0 <= check[name]["capture_area"] <= 1.0
-    assert check[name]["scenarios"] == 2
-  assert saved["heldout"]["tuned"] == check["tuned"]
+      assert saved["heldout_map"][name][key] == check[name][key]
+    assert 0.0 <= check[name]["recovered"] <= 1.0
+    assert check[name]["pushes"] == 2
   assert "gains.k_xi[2]" in saved["search_space"]
   with open(os.path.join(out, "gains.json")) as f:
     gains = json.load(f)
@@ -193,6 +193,12 @@ def test_bad_input():
     tune.check({"paper": controller.default_params()}, "thor")
   with pytest.raises(ValueError, match="check_on"):
     tune.run("humanoid", "unused", check_on=("thor",))
+  with pytest.raises(ValueError, match="magnitudes"):
+    tune.run("humanoid", "unused", magnitudes=(100.0, float("nan")))
+  with pytest.raises(ValueError, match="directions"):
+    tune.check({"paper": controller.default_params()}, "lip", directions=0)
+  with pytest.raises(ValueError, match="magnitudes"):
+    tune.heldout_map(magnitudes=())
 
 
 @SLOW
@@ -212,10 +218,11 @@ def test_check_a_gains_file_on_the_other_plant(tmp_path):
   humanoid's check runs in the `run` test)."""
   path = tmp_path / "gains.json"
   path.write_text(json.dumps({"gains": {"k_xi": [3.0, 3.0, 7.5]}, "dob": {"smoothing": 1.0}}))
-  result = tune.check_gains_file(str(path), "lip", n=2, horizon=1.0)
-  assert set(result) >= {"paper", "gains", "model", "horizon_s"}
+  result = tune.check_gains_file(str(path), "lip", directions=2, magnitudes=(50.0,),
+                                 horizon=1.0)
+  assert set(result) >= {"paper", "gains", "model", "horizon_s", "heldout_map"}
   for name in ("paper", "gains"):
-    assert 0.0 <= result[name]["capture_area"] <= 1.0
+    assert 0.0 <= result[name]["recovered"] <= 1.0
     assert np.isfinite(result[name]["rms_dcm_error_m"])
   (tmp_path / "bad.json").write_text('{"gains": {"k_xi": [1, NaN, 3]}}')
   with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):

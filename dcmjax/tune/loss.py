@@ -9,6 +9,14 @@ outcome equals `rollout.rollout`'s. The loss reads the step's `Record`.
 The loss: the mean over the B scenarios of Σ_i w_i J_i, with, per scenario
 over the horizon T (means over its N = T/dt control steps; x-y throughout):
 
+  J_capture = s·softplus(m/s)             m   the capture margin, the main term: m
+                                              the signed distance of the DCM ξ_T, at
+                                              the end of the horizon (or at the fall,
+                                              where the robot is frozen), beyond what
+                                              the support polygon and the CMP box can
+                                              capture without a step, P ⊕ B
+                                              (`polygon.box_distance`; < 0 inside);
+                                              s = 2 cm; w = 1e3 /m;
   J_dcm  = (1/T)∫ |ξ_r − ξ|² dt           m²  DCM tracking error (Eq. 5's error),
                                               w = 1e4 /m² (so cm²);
   J_vrp  = (1/T)∫ |l̇_a / (m g)|² dt       1   effort: the horizontal momentum rate
@@ -19,17 +27,21 @@ over the horizon T (means over its N = T/dt control steps; x-y throughout):
                                               from the CoP, the torque about the CoM
                                               (Eq. 4: [τ_y, −τ_x]/(mg)); w = 1e4 /m²;
   J_step = Σ_k |p_k − p_k⁻|²               m²  step length: each footstep p_k against
-                                              where that foot stood; w = 10 /m²;
-  J_fall = (1/T)∫ s·softplus((d − b)/s) dt  m   falling surrogate: d the DCM's distance
-                                              outside the support polygon, b = 0.3 m
-                                              the capture bound (a recovering step
-                                              keeps d about below it), s = 0.02 m;
-                                              w = 100 /m.
+                                              where that foot stood; w = 10 /m².
+
+The capture margin is the surrogate for the capture map. A DCM in P ⊕ B at
+rest can be held (0-step capturability of the reduced-order model), so a
+rollout that ends with m < 0 is capturable where it stands; J_capture is
+then about 0. A rollout that needed a step more than it may take (frozen
+where it asked, m a few cm to tens of cm) or still drifts at T costs about
+w·m, and its gradient moves the gains towards keeping the DCM capturable.
+Over a distribution of pushes and their timing (`PushDistribution`) the mean
+is a smoothed count of the pushes not captured, weighted by how far they
+miss. A rollout that diverged is frozen about `loop.Limits.fall_distance`
+out, where m barely depends on the gains.
 
 After a fall (`dcmjax.loop.fall_reason`) J_dcm, J_vrp and J_cop stop
-accumulating and d stays at its last value for the rest of the horizon (the
-fallen robot is frozen), so a fall costs about (1 − b)·w per unit of the
-horizon left. `Weights` holds the weights, `LossConfig` b and s. The DOB's
+accumulating. `Weights` holds the weights, `LossConfig` s. The DOB's
 deadband is smoothed (`tracking.dob_estimate`, width `smoothing`, 1 N)
 inside the loss.
 
@@ -40,8 +52,8 @@ derivative within a piece, the pathwise one. `loss_and_grad` computes the
 same derivative in forward mode (one rollout carrying the ~20 tangents),
 whose program compiles in about a third of reverse mode's time. The trigger
 margin enters only the trigger's comparison, so its gradient is zero; yet it
-is the loss's strongest lever (it decides whether and when to step), so
-`dcmjax.tune.optimise.fit` searches it without derivatives.
+decides whether and when to step, so `dcmjax.tune.optimise.fit` searches it
+without derivatives.
 """
 
 import dataclasses
@@ -57,11 +69,11 @@ from dcmjax.tune.params import Gains, as_gains, from_controller, to_controller
 from dcmjax.tune.problem import Problem, Terms, Weights, make_problem, model_defaults
 
 
-def _excursion(xi, support):
-  """The DCM's distance outside the support polygon, m (0 inside), with finite gradients."""
-  offset = xi - polygon.project(xi, support)
-  d2 = jnp.sum(offset**2)
-  return jnp.where(d2 > 0, jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), 0.0)
+def capture_margin(robot, obs, support):
+  """m: the DCM's signed distance beyond the support polygon grown by the CMP box, P ⊕ B
+  (`polygon.box_distance`; ≤ 0 where the feet can hold it without a step)."""
+  xi = dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0])
+  return polygon.box_distance(xi[:2], support, robot.cmp_offset_max)
 
 
 def _step_lengths(feet, step_foot, step_pos):
@@ -87,14 +99,11 @@ def _simulate(problem: Problem, params: controller.ControllerParams):
   def body(carry, _):
     state, acc = carry
     state, rec = loop.step(plant, params, state, loop.masked, problem.replan)
-    alive = ~rec.fell  # the effort and error terms stop at a fall; the fall term goes on
+    alive = ~rec.fell  # the effort and error terms stop at a fall
     sq = lambda x: jnp.where(alive, jnp.sum(x[:, :2] ** 2, axis=-1), 0.0)
-    d = jax.vmap(_excursion)(rec.xi[:, :2], rec.support)
-    s = config.fall_width
-    acc = Terms(dcm=acc.dcm + sq(rec.xi_ref - rec.xi),
+    acc = Terms(capture=acc.capture, dcm=acc.dcm + sq(rec.xi_ref - rec.xi),
                 vrp=acc.vrp + sq(rec.realised_rate * weight),
-                cop=acc.cop + sq(rec.cmp - rec.cop), step=acc.step,
-                fall=acc.fall + s * jax.nn.softplus((d - config.fall_bound) / s))
+                cop=acc.cop + sq(rec.cmp - rec.cop), step=acc.step)
     return (state, acc), None
 
   if problem.remat:
@@ -110,9 +119,11 @@ def _simulate(problem: Problem, params: controller.ControllerParams):
   (state, acc), _ = jax.lax.scan(body, init, None, length=problem.steps)
   ctrl = state.controller
   steps = problem.steps
-  terms = Terms(acc.dcm / steps, acc.vrp / steps, acc.cop / steps,
-                jax.vmap(_step_lengths)(feet0, ctrl.step_foot, ctrl.step_pos),
-                acc.fall / steps)
+  s = config.capture_width
+  margin = jax.vmap(capture_margin, (None, 0, 0))(robot, state.plant.obs,
+                                                  state.plant.info.support)
+  terms = Terms(s * jax.nn.softplus(margin / s), acc.dcm / steps, acc.vrp / steps,
+                acc.cop / steps, jax.vmap(_step_lengths)(feet0, ctrl.step_foot, ctrl.step_pos))
   return terms, loop.outcome(state)
 
 

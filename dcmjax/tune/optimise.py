@@ -1,11 +1,13 @@
 """The optimisers: Adam on the log gains with a trigger-margin search (`fit`), and the
-zeroth-order baselines on the same rollout budget (`cma_es`, `random_search`)."""
+zeroth-order baselines on the same rollout budget: CMA-ES from evosax (`cma_es`; the
+`baselines` extra) and random search (`random_search`)."""
 
 import math
 import sys
 import time
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -22,14 +24,20 @@ class History(NamedTuple):
   loss: np.ndarray      # the evaluated loss
   best: np.ndarray      # the lowest loss so far
   wall_s: np.ndarray    # s since the optimiser started (compile included)
+  theta: np.ndarray     # (E, D) the point evaluated, θ = ln p of the free entries
   terms: np.ndarray | None = None  # (E, 5) the mean of each `Terms` term (`fit` only)
   gradient: np.ndarray | None = None  # (E,) bool: the loss and its gradient (`fit` only)
 
+  def incumbents(self) -> np.ndarray:
+    """(K,) the indices of the evaluations that lowered the best loss so far."""
+    return np.flatnonzero(self.loss < np.concatenate([[np.inf], self.best[:-1]]))
 
-def history(losses, walls, batch, terms=None, gradient=None) -> History:
+
+def history(losses, walls, batch, thetas, terms=None, gradient=None) -> History:
   losses = np.asarray(losses, float)
   return History(batch * np.arange(1, len(losses) + 1), losses, np.minimum.accumulate(losses),
-                 np.asarray(walls, float), None if terms is None else np.asarray(terms, float),
+                 np.asarray(walls, float), np.asarray(thetas, float),
+                 None if terms is None else np.asarray(terms, float),
                  None if gradient is None else np.asarray(gradient, bool))
 
 
@@ -90,8 +98,8 @@ def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float 
       parts, _ = terms_at(problem, space.params(theta), space.free)
       value = total(problem.weights, parts)
     value = float(value)
-    rows.append((value, time.perf_counter() - bar.start, [float(jnp.mean(t)) for t in parts],
-                 gradient))
+    rows.append((value, time.perf_counter() - bar.start, theta,
+                 [float(jnp.mean(t)) for t in parts], gradient))
     if value < best[0]:
       best = (value, theta)
     if gradient:
@@ -117,90 +125,89 @@ def fit(problem: Problem, params0: Gains, steps: int = 20, learning_rate: float 
     bar(k + 1, best[0])
     updates, state = opt.update(np.where(np.isfinite(grad), grad, 0.0), state, theta)
     theta = space.clip(optax.apply_updates(theta, updates))
-  losses, walls, terms, gradient = zip(*rows)
-  return space.params(best[1]), history(losses, walls, problem.size, terms, gradient)
+  losses, walls, thetas, terms, gradient = zip(*rows)
+  return space.params(best[1]), history(losses, walls, problem.size, thetas, terms, gradient)
+
+
+class _Recorder:
+  """Evaluates f, keeping every point, its loss, the wall time and the best so far."""
+
+  def __init__(self, f, label, evaluations, progress):
+    self.f, self.evaluations = f, evaluations
+    self.losses, self.walls, self.thetas = [], [], []
+    self.best, self.best_theta = np.inf, None
+    self.bar = Progress(label, evaluations, progress)
+
+  def __call__(self, theta):
+    value = float(self.f(theta))
+    self.losses.append(value)
+    self.walls.append(time.perf_counter() - self.bar.start)
+    self.thetas.append(np.asarray(theta, float))
+    if value < self.best:
+      self.best, self.best_theta = value, np.asarray(theta, float)
+    self.bar(len(self.losses), self.best)
+    return value
+
+  @property
+  def left(self) -> int:
+    return self.evaluations - len(self.losses)
+
+  def result(self):
+    return self.best_theta, self.losses, self.walls, self.thetas
 
 
 def random_search(f, lo, hi, theta0, evaluations: int, seed: int = 0, progress=False):
-  """Uniform samples of θ in the box [lo, hi], `theta0` first; (best θ, losses, walls)."""
+  """Uniform samples of θ in the box [lo, hi], `theta0` first; (best θ, losses, walls,
+  points)."""
   rng = np.random.default_rng([int(seed), 7])
-  losses, walls, best, best_theta = [], [], np.inf, np.asarray(theta0, float)
-  bar = Progress("random", evaluations, progress)
-  for k in range(evaluations):
-    theta = np.asarray(theta0, float) if k == 0 else rng.uniform(lo, hi)
-    value = float(f(theta))
-    losses.append(value)
-    walls.append(time.perf_counter() - bar.start)
-    if value < best:
-      best, best_theta = value, theta
-    bar(k + 1, best)
-  return best_theta, losses, walls
+  record = _Recorder(f, "random", evaluations, progress)
+  record(np.asarray(theta0, float))
+  while record.left > 0:
+    record(rng.uniform(lo, hi))
+  return record.result()
 
 
 def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0.15,
            population: int | None = None, progress=False):
-  """(μ/μ_w, λ)-CMA-ES (Hansen, "The CMA evolution strategy: a tutorial", 2016) on the
-  box [lo, hi] scaled to [0, 1]^D, from `theta0`; (best θ, losses, walls).
+  """CMA-ES (Hansen, "The CMA evolution strategy: a tutorial", 2016), evosax's
+  `CMA_ES`, on the box [lo, hi] scaled to [0, 1]^D, from `theta0`, initial step
+  `sigma0` (of the box); (best θ, losses, walls, points). `theta0` is evaluated
+  first.
 
-  Cumulative step-size adaptation, rank-one and rank-μ covariance updates. A
-  candidate outside the box is evaluated at its projection, and ranked with a
+  A candidate outside the box is evaluated at its projection and ranked with a
   quadratic penalty on its distance, which keeps the mean inside. The last
-  generation may be cut short by the budget of `evaluations`.
+  generation may be cut short by the budget of `evaluations` (and is then not told).
+  Needs evosax: `pip install "dcmjax[baselines]"`.
   """
+  try:
+    from evosax.algorithms import CMA_ES
+  except ImportError:
+    raise ImportError('cma_es: needs evosax, the JAX evolution-strategies library: '
+                      'pip install "dcmjax[baselines]"') from None
   lo, hi = np.asarray(lo, float), np.asarray(hi, float)
   n, width = len(lo), hi - lo
   lam = population or 4 + int(3 * math.log(n))
-  mu = lam // 2
-  w = math.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
-  w /= w.sum()
-  mueff = 1.0 / np.sum(w**2)
-  cc = (4 + mueff / n) / (n + 4 + 2 * mueff / n)
-  cs = (mueff + 2) / (n + mueff + 5)
-  c1 = 2 / ((n + 1.3) ** 2 + mueff)
-  cmu = min(1 - c1, 2 * (mueff - 2 + 1 / mueff) / ((n + 2) ** 2 + mueff))
-  damps = 1 + 2 * max(0.0, math.sqrt((mueff - 1) / (n + 1)) - 1) + cs
-  chi_n = math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2))
-  rng = np.random.default_rng([int(seed), 11])
   mean = (np.asarray(theta0, float) - lo) / width
-  sigma, cov = sigma0, np.eye(n)
-  pc, ps = np.zeros(n), np.zeros(n)
-  basis, scale = np.eye(n), np.ones(n)
-  losses, walls, best, best_theta = [], [], np.inf, np.asarray(theta0, float)
-  bar = Progress("CMA-ES", evaluations, progress)
-  generation = 0
-  while len(losses) < evaluations:
-    y = rng.standard_normal((lam, n)) @ (basis * scale).T
-    x = mean + sigma * y
-    fitness = []
-    for candidate in x[:evaluations - len(losses)]:
-      inside = np.clip(candidate, 0.0, 1.0)
-      theta = lo + inside * width
-      value = float(f(theta))
-      losses.append(value)
-      walls.append(time.perf_counter() - bar.start)
-      if value < best:
-        best, best_theta = value, theta
-      fitness.append(value + 1e3 * float(np.sum((candidate - inside) ** 2)))
-      bar(len(losses), best)
-    if len(fitness) < lam:  # the budget ended within the generation
+  record = _Recorder(f, "CMA-ES", evaluations, progress)
+  record(np.asarray(theta0, float))
+  es = CMA_ES(population_size=lam, solution=jnp.zeros(n, jnp.float32))
+  params = es.default_params.replace(std_init=jnp.float32(sigma0))
+  key, k = jax.random.split(jax.random.key(int(seed)))
+  state = es.init(k, jnp.asarray(mean, jnp.float32), params)
+  while record.left > 0:
+    key, k_ask, k_tell = jax.random.split(key, 3)
+    x, state = es.ask(k_ask, state, params)
+    x = np.asarray(x, float)
+    if record.left < lam:  # the budget ends within this generation
+      for candidate in x[:record.left]:
+        record(lo + np.clip(candidate, 0.0, 1.0) * width)
       break
-    order = np.argsort(fitness)[:mu]
-    y_w = w @ y[order]
-    mean = mean + sigma * y_w
-    inv_sqrt = (basis / scale) @ basis.T
-    ps = (1 - cs) * ps + math.sqrt(cs * (2 - cs) * mueff) * inv_sqrt @ y_w
-    generation += 1
-    hsig = float(np.linalg.norm(ps) / math.sqrt(1 - (1 - cs) ** (2 * generation)) / chi_n
-                 < 1.4 + 2 / (n + 1))
-    pc = (1 - cc) * pc + hsig * math.sqrt(cc * (2 - cc) * mueff) * y_w
-    rank_mu = (y[order].T * w) @ y[order]
-    cov = ((1 - c1 - cmu) * cov + c1 * (np.outer(pc, pc) + (1 - hsig) * cc * (2 - cc) * cov)
-           + cmu * rank_mu)
-    sigma *= math.exp((cs / damps) * (np.linalg.norm(ps) / chi_n - 1))
-    cov = 0.5 * (cov + cov.T)
-    eigenvalues, basis = np.linalg.eigh(cov)
-    scale = np.sqrt(np.maximum(eigenvalues, 1e-20))
-  return best_theta, losses, walls
+    inside = np.clip(x, 0.0, 1.0)
+    fitness = np.array([record(lo + c * width) for c in inside])
+    fitness += 1e3 * np.sum((x - inside) ** 2, axis=1)
+    state, _ = es.tell(k_tell, jnp.asarray(x, jnp.float32), jnp.asarray(fitness, jnp.float32),
+                       state, params)
+  return record.result()
 
 
 def baseline(method: str, problem: Problem, space: Space, evaluations: int, seed: int = 0,
@@ -210,6 +217,6 @@ def baseline(method: str, problem: Problem, space: Space, evaluations: int, seed
   dtype = problem.dtype
   f = lambda theta: objective(problem, space.params(jnp.asarray(theta, dtype)))
   run_method = {"cma-es": cma_es, "random": random_search}[method]
-  theta, losses, walls = run_method(f, space.lo, space.hi, space.theta0(), evaluations, seed,
-                                    progress=progress)
-  return space.params(jnp.asarray(theta, dtype)), history(losses, walls, problem.size)
+  theta, losses, walls, thetas = run_method(f, space.lo, space.hi, space.theta0(), evaluations,
+                                            seed, progress=progress)
+  return space.params(jnp.asarray(theta, dtype)), history(losses, walls, problem.size, thetas)

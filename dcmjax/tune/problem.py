@@ -23,7 +23,7 @@ from envs import push as push_lib
 
 class PushDistribution(NamedTuple):
   """One push per scenario: uniform magnitude, direction, onset and duration (ours)."""
-  magnitude: tuple = (40.0, 300.0)  # N
+  magnitude: tuple = (40.0, 400.0)  # N
   direction: tuple = (0.0, 360.0)   # deg, world frame (0 forward, 90 left)
   onset: tuple = (0.05, 0.4)        # s
   duration: tuple = (0.1, 0.3)      # s
@@ -57,28 +57,26 @@ def scenarios_from_pushes(pushes, dtype=jnp.float32) -> Scenario:
 
 
 class Terms(NamedTuple):
-  """The loss terms of each scenario (module docstring), SI units."""
-  dcm: jax.Array   # m²
-  vrp: jax.Array   # 1
-  cop: jax.Array   # m²
-  step: jax.Array  # m²
-  fall: jax.Array  # m
+  """The loss terms of each scenario (`dcmjax.tune.loss`), SI units."""
+  capture: jax.Array  # m
+  dcm: jax.Array      # m²
+  vrp: jax.Array      # 1
+  cop: jax.Array      # m²
+  step: jax.Array     # m²
 
 
 class Weights(NamedTuple):
-  """Each term's weight (module docstring), per its unit."""
+  """Each term's weight (`dcmjax.tune.loss`), per its unit."""
+  capture: float = 1e3
   dcm: float = 1e4
   vrp: float = 10.0
   cop: float = 1e4
   step: float = 10.0
-  fall: float = 100.0
 
 
 class LossConfig(NamedTuple):
-  """The falling surrogate's shape (module docstring)."""
-  fall_bound: float = 0.3    # m, b: the DCM's distance outside the support polygon that a
-                             #   recovering step stays within
-  fall_width: float = 0.02   # m, s: the softplus's width
+  """The capture margin's smoothing (`dcmjax.tune.loss`)."""
+  capture_width: float = 0.02  # m, s: the softplus's width
 
 
 @functools.partial(jax.tree_util.register_dataclass,
@@ -124,7 +122,7 @@ class Problem:
 # seconds on a CPU. The reduced-order model's CoM height is constant, so its z entries
 # change nothing.
 DEFAULTS = {
-    "lip": {"n": 24, "horizon": 2.5, "plant": {}, "z_factor": None, "forward_search": True},
+    "lip": {"n": 64, "horizon": 3.0, "plant": {}, "z_factor": None, "forward_search": True},
     "humanoid": {"n": 4, "horizon": 0.75, "plant": {"differentiable": True}, "z_factor": 2.0,
                  "forward_search": False},
 }

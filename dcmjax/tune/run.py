@@ -1,5 +1,5 @@
-"""`dcmjax tune`: tune, compare on held-out pushes and on the true closed loop, write
-gains.json, result.json and the loss curves (`run`)."""
+"""`dcmjax tune`: tune, judge on the held-out map of the true closed loop, compare with the
+baselines, write gains.json, result.json and the figures (`run`, `compare`)."""
 
 import concurrent.futures
 import json
@@ -10,31 +10,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcmjax import controller
-from dcmjax.tune.check import CHECK_HORIZON, CHECK_N, check
-from dcmjax.tune.loss import objective, terms_at, total
+from dcmjax.tune.check import CHECK_HORIZON, MAP_DIRECTIONS, MAP_MAGNITUDES, check, heldout_map
+from dcmjax.tune.loss import terms_at, total
 from dcmjax.tune.optimise import History, baseline, fit
 from dcmjax.tune.params import from_controller, gains_dict, to_controller
 from dcmjax.tune.problem import (DEFAULTS, PushDistribution, Terms, make_problem,
                                  model_defaults)
 from dcmjax.tune.space import search_space
 
-def _plot_curves(curves, path, title, heldout=None, target=None):
+def _plot_loss(hist: History, path: str, title: str, heldout):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
   fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-  colors = {"gradient (Adam) + trigger search": "tab:blue", "gradient alone": "tab:purple",
-            "CMA-ES": "tab:orange", "random search": "tab:green"}
-  for name, hist in curves.items():
-    color = colors.get(name)
-    ax.plot(hist.rollouts, hist.loss, ".", color=color, alpha=0.3, ms=3)
-    ax.plot(hist.rollouts, hist.best, "-", color=color, label=f"{name}: best so far")
-  if heldout is not None:
-    ax.plot(heldout[0], heldout[1], "s", color="k", mfc="none",
-            label="held-out loss (paper gains, tuned)")
-  if target is not None:
-    ax.axhline(target, color="tab:orange", ls=":", lw=1, label="CMA-ES final")
+  ax.plot(hist.rollouts, hist.loss, ".", color="tab:blue", alpha=0.3, ms=3)
+  ax.plot(hist.rollouts, hist.best, "-", color="tab:blue",
+          label="gradient (Adam) + trigger search: best so far")
+  ax.plot(heldout[0], heldout[1], "s", color="k", mfc="none",
+          label="held-out loss (paper gains, tuned)")
   ax.set_xlabel("rollouts")
   ax.set_ylabel("loss")
   ax.set_yscale("log")
@@ -44,47 +38,139 @@ def _plot_curves(curves, path, title, heldout=None, target=None):
   plt.close(fig)
 
 
-def _first_reaching(hist: History, target: float):
-  """The rollouts at which `hist` first reaches `target` (None: never)."""
-  hit = np.nonzero(hist.best <= target)[0]
-  return int(hist.rollouts[hit[0]]) if hit.size else None
+COLORS = {"gradient": "tab:blue", "cma-es": "tab:orange", "random": "tab:green"}
+LABELS = {"gradient": "gradient (Adam) + trigger search", "cma-es": "CMA-ES (evosax)",
+          "random": "random search"}
+
+
+def _plot_comparison(curves: dict, targets, path: str, title: str):
+  """Held-out loss of each method's best-so-far gains against rollouts, per seed."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(7.5, 4.8), constrained_layout=True)
+  styles = ("-", "--", ":")
+  for method, runs in curves.items():
+    for k, (rollouts, values) in enumerate(runs):
+      ax.step(rollouts, np.minimum.accumulate(values), where="post", color=COLORS[method],
+              ls=styles[k % 3], label=LABELS[method] if k == 0 else None)
+  for k, target in enumerate(targets):
+    ax.axhline(target, color="tab:orange", ls=styles[k % 3], lw=0.8, alpha=0.6,
+               label="CMA-ES's best held-out value, per seed" if k == 0 else None)
+  ax.set_xscale("log")
+  ax.set_xlabel("rollouts")
+  ax.set_ylabel("held-out loss of the best gains so far")
+  ax.set_title(title)
+  ax.legend(fontsize=8)
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def _heldout_curve(hist: History, space, heldout):
+  """(rollouts, held-out loss) at each evaluation that lowered the best training loss."""
+  rows = hist.incumbents()
+  values = [float(total(heldout.weights, terms_at(heldout, space.params(hist.theta[i]),
+                                                  space.free)[0])) for i in rows]
+  return hist.rollouts[rows].tolist(), values
+
+
+def _first_reaching(curve, target: float):
+  """The rollouts at which a held-out curve first reaches `target` (None: never)."""
+  rollouts, values = curve
+  hit = [r for r, v in zip(rollouts, values) if v <= target]
+  return int(hit[0]) if hit else None
+
+
+def compare(model: str, seeds=(0, 1, 2), evaluations: int = 150, steps: int | None = None,
+            learning_rate: float = 0.1, n: int | None = None, horizon: float | None = None,
+            progress: bool = False) -> tuple[dict, dict]:
+  """The gradient method (`fit`) against CMA-ES (evosax) and random search, on an equal
+  budget of `evaluations` loss evaluations (each B rollouts) per method, for each seed
+  (its own training pushes, held-out pushes and optimiser seed).
+
+  Each method's progress is the held-out loss (the loss on the seed's held-out pushes,
+  stream 1) of its best-so-far gains. The target of a seed is CMA-ES's best held-out
+  value; each method's rollouts to it are those of its first best-so-far gains at or
+  below it (None: never). Returns (the "comparison" dict of result.json, the curves).
+  `steps`: the gradient's (default: as many as fit in the budget).
+  """
+  curves = {m: [] for m in COLORS}
+  out = {"target": "CMA-ES's best held-out value", "seeds": list(seeds),
+         "evaluations": int(evaluations), "targets": [],
+         **{f"{key}_rollouts_to_target": [] for key in ("gradient", "cmaes", "random")},
+         "final_heldout": {m: [] for m in COLORS}, "wall_s": {m: [] for m in COLORS}}
+  for seed in seeds:
+    train = make_problem(model, n=n, seed=seed, stream=0, horizon=horizon)
+    heldout = make_problem(model, n=n, seed=seed, stream=1, horizon=horizon)
+    params0 = from_controller(train.base)
+    space = search_space(params0, model)
+    out["budget_rollouts"] = int(evaluations) * train.size
+    per_seed = {}
+    t = time.perf_counter()
+    # fit makes 1 + 6 (the trigger-margin scan) + steps + 2·⌊steps/10⌋ evaluations.
+    k = steps if steps is not None else max(1, int((evaluations - 7) / 1.2))
+    _, hist = fit(train, params0, k, learning_rate, space, progress=progress)
+    per_seed["gradient"] = (hist, time.perf_counter() - t)
+    for method in ("cma-es", "random"):
+      t = time.perf_counter()
+      _, h = baseline(method, train, space, evaluations, seed, progress)
+      per_seed[method] = (h, time.perf_counter() - t)
+    for method, (h, wall) in per_seed.items():
+      curves[method].append(_heldout_curve(h, space, heldout))
+      out["final_heldout"][method].append(curves[method][-1][1][-1])
+      out["wall_s"][method].append(wall)
+    target = min(curves["cma-es"][-1][1])
+    out["targets"].append(target)
+    for method, key in (("gradient", "gradient"), ("cma-es", "cmaes"), ("random", "random")):
+      out[f"{key}_rollouts_to_target"].append(_first_reaching(curves[method][-1], target))
+  ratios = [None if g is None else g / c for g, c in
+            zip(out["gradient_rollouts_to_target"], out["cmaes_rollouts_to_target"])]
+  median = float(np.median([np.inf if r is None else r for r in ratios]))
+  out["gradient_to_cmaes_ratio"] = ratios
+  out["median_ratio"] = median if np.isfinite(median) else None  # None: not reached
+  return out, curves
 
 
 def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 0,
-        baselines: bool = False, evaluations: int | None = None, n: int | None = None,
+        baselines: bool = False, evaluations: int = 150, seeds=(0, 1, 2), n: int | None = None,
         horizon: float | None = None, learning_rate: float = 0.1, progress: bool = True,
-        check_on=(), check_n: int = CHECK_N, check_horizon: dict | None = None) -> dict:
+        check_on=(), directions: int = MAP_DIRECTIONS, magnitudes=MAP_MAGNITUDES,
+        check_horizon: dict | None = None) -> dict:
   """Tunes the gains on n seeded training pushes (n, horizon: `DEFAULTS` of the model)
   and writes, in `out_dir`:
 
   gains.json   the tuned `Gains` by name, natural units, and the deadband's
                smoothing (`load_gains` reads it);
   loss.png     training loss against rollouts, held-out loss before and after;
-  compare.png  with `baselines`: the gradient method (`fit`), the gradient alone
-               (no trigger-margin search), CMA-ES and random search, each with
-               `evaluations` loss evaluations (default: as many as `fit` made:
-               the same rollout budget);
-  result.json  train/held-out losses before and after (n held-out pushes, never
-               trained on, the loss's horizon), rollouts, wall time, the loss terms;
-               "check": per plant (the model's, then `check_on`'s), the paper's
-               controller (hard deadband) beside the tuned one on the true closed
-               loop (`check`: `check_n` held-out pushes and the capture grid over
-               `check_horizon[plant]` s, default `CHECK_HORIZON`): capture-map area,
-               RMS DCM error, falls. "heldout" and "capture" (paper, tuned): the
-               model's own check.
+  result.json  train/held-out losses before and after (n held-out pushes, stream 1,
+               never trained on, the loss's horizon), rollouts, wall time, the loss
+               terms; "heldout_map": the paper's controller (hard deadband) beside the
+               tuned one on the held-out map of the model's true closed loop (`check`:
+               `directions` × `magnitudes`, over `check_horizon[model]` s, default
+               `CHECK_HORIZON`): the share recovered, the RMS DCM error and the falls;
+               "check": the same per plant (the model's, then `check_on`'s);
+               with `baselines`, "comparison" (`compare`: gradient, CMA-ES and random
+               search, `evaluations` loss evaluations each, per seed of `seeds`);
+  compare.png  with `baselines`: the held-out loss of each method's best gains so far
+               against rollouts, per seed, and the targets.
   Returns the result.json dict.
   """
   start = time.perf_counter()
   defaults = model_defaults(model)
   if steps < 1:
     raise ValueError(f"steps: must be ≥ 1, got {steps}")
+  if baselines and not (isinstance(evaluations, int) and evaluations >= 1):
+    raise ValueError(f"evaluations: must be an integer ≥ 1, got {evaluations!r}")
   check_on = (check_on,) if isinstance(check_on, str) else tuple(check_on)
   for other in check_on:
     if other not in DEFAULTS:
       raise ValueError(f"check_on: {other!r} is not one of {', '.join(DEFAULTS)}")
+  heldout_map(seed, directions, magnitudes)  # checks the map before any long computation
   plants = (model,) + tuple(m for m in dict.fromkeys(check_on) if m != model)
   horizons = {**CHECK_HORIZON, **(check_horizon or {})}
-  check_options = lambda m: dict(n=check_n, seed=seed, horizon=horizons[m])
+  check_options = lambda m: dict(seed=seed, directions=directions, magnitudes=magnitudes,
+                                 horizon=horizons[m])
   train = make_problem(model, n=n, seed=seed, stream=0, horizon=horizon)
   heldout = make_problem(model, n=n, seed=seed, stream=1, horizon=horizon)
   n, horizon = train.size, train.steps * float(train.plant.robot.dt)
@@ -117,9 +203,7 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
         checks[m] = check(candidates, m, **check_options(m))
       checks[m]["check_s"] = time.perf_counter() - t
   own = checks[model]
-  capture = {name: {"survived": own[name]["capture_area"],
-                    "recovered": own[name]["capture_recovered"], **own["capture_grid"]}
-             for name in candidates}
+  summary = lambda r: {k: r[k] for k in ("recovered", "rms_dcm_error_m", "falls")}
   terms = lambda row: dict(zip(Terms._fields, map(float, row)))
   result = {
       "model": model, "seed": seed, "steps": steps, "learning_rate": learning_rate,
@@ -141,45 +225,23 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
                 "train_final": terms(hist.terms[int(np.argmin(hist.loss))]),
                 "heldout_initial": terms(map(jnp.mean, initial[0])),
                 "heldout_final": terms(map(jnp.mean, final[0]))},
-      "heldout": {name: own[name] for name in candidates},
-      "capture": capture,
+      "heldout_map": {**{k: own["heldout_map"][k] for k in
+                         ("directions", "magnitudes_N", "onsets_s", "durations_s")},
+                      "horizon_s": own["horizon_s"],
+                      **{name: summary(own[name]) for name in candidates}},
       "check": checks,
       "search_space": list(space.names),
       "history": {"rollouts": hist.rollouts.tolist(), "loss": hist.loss.tolist()},
   }
-  label = "gradient (Adam) + trigger search"
-  curves = {label: hist}
-  _plot_curves(curves, os.path.join(out_dir, "loss.png"), f"{model}: training loss",
-               heldout=([0, hist.rollouts[-1]], [result["heldout_initial"],
-                                                 result["heldout_final"]]))
+  _plot_loss(hist, os.path.join(out_dir, "loss.png"), f"{model}: training loss",
+             heldout=([0, hist.rollouts[-1]], [result["heldout_initial"],
+                                               result["heldout_final"]]))
   if baselines:
-    evaluations = len(hist.loss) if evaluations is None else int(evaluations)
-    compare = {"evaluations": evaluations, "budget_rollouts": evaluations * train.size}
-    t = time.perf_counter()
-    _, plain = fit(train, params0, evaluations, learning_rate, space, scan=0, search_every=0,
-                   progress=progress)
-    curves["gradient alone"] = plain
-    compare["gradient_alone"] = {"final": float(plain.best[-1]),
-                                 "rollouts": int(plain.rollouts[-1]),
-                                 "wall_s": time.perf_counter() - t}
-    for method, name in (("cma-es", "CMA-ES"), ("random", "random search")):
-      t = time.perf_counter()
-      best, h = baseline(method, train, space, evaluations, seed, progress)
-      curves[name] = h
-      compare[method] = {"final": float(h.best[-1]), "rollouts": int(h.rollouts[-1]),
-                         "wall_s": time.perf_counter() - t, "gains": gains_dict(best),
-                         "heldout": float(objective(heldout, best))}
-    target = compare["cma-es"]["final"]
-    for key, h in (("gradient", hist), ("gradient_alone", plain)):
-      reached = _first_reaching(h, target)
-      compare.setdefault(key, {}).update(
-          final=float(h.best[-1]), rollouts=int(h.rollouts[-1]), wall_s=float(h.wall_s[-1]),
-          rollouts_to_cma_es_final=reached,
-          ratio_to_cma_es_rollouts=None if reached is None else
-          reached / compare["cma-es"]["rollouts"])
-    result["baselines"] = compare
-    _plot_curves(curves, os.path.join(out_dir, "compare.png"),
-                 f"{model}: gradient vs zeroth-order, same rollout budget", target=target)
+    comparison, curves = compare(model, seeds, evaluations, None, learning_rate, n, horizon,
+                                 progress)
+    result["comparison"] = comparison
+    _plot_comparison(curves, comparison["targets"], os.path.join(out_dir, "compare.png"),
+                     f"{model}: held-out loss against rollouts, {len(seeds)} seeds, equal budget")
   # Each kind of evaluation's mean time, its first (which compiles) left out; the
   # humanoid's search points run the gradient's program (`terms_at`).
   spent = np.diff(hist.wall_s, prepend=0.0)
