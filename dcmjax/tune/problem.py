@@ -123,7 +123,7 @@ class Problem:
 # change nothing.
 DEFAULTS = {
     "lip": {"n": 64, "horizon": 3.0, "plant": {}, "z_factor": None, "forward_search": True},
-    "humanoid": {"n": 4, "horizon": 0.75, "plant": {"differentiable": True}, "z_factor": 2.0,
+    "humanoid": {"n": 8, "horizon": 1.5, "plant": {"differentiable": True}, "z_factor": 2.0,
                  "forward_search": False},
 }
 
