@@ -122,7 +122,7 @@ class Problem:
 # seconds on a CPU. The reduced-order model's CoM height is constant, so its z entries
 # change nothing.
 DEFAULTS = {
-    "lip": {"n": 64, "horizon": 3.0, "plant": {}, "z_factor": None, "forward_search": True},
+    "lip": {"n": 32, "horizon": 2.5, "plant": {}, "z_factor": None, "forward_search": True},
     "humanoid": {"n": 8, "horizon": 1.5, "plant": {"differentiable": True}, "z_factor": 2.0,
                  "forward_search": False},
 }
