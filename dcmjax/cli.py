@@ -166,8 +166,9 @@ def build_parser():
 
 
 def main(argv=None):
-  """Runs a subcommand; returns the exit status: 0, 2 for bad input (one line on stderr),
-  130 for Ctrl-C (one line, saying how to resume where the work can be)."""
+  """Runs a subcommand; returns the exit status: 0, 2 for bad input or a missing optional
+  extra (one line on stderr), 130 for Ctrl-C (one line, saying how to resume where the
+  work can be)."""
   try:
     args = build_parser().parse_args(argv)
   except SystemExit as e:  # --help, or argparse's one-line error
@@ -175,7 +176,7 @@ def main(argv=None):
   _enable_compilation_cache()
   try:
     args.func(args)
-  except ValueError as e:
+  except (ValueError, ImportError) as e:  # bad input, or an optional extra not installed
     print(f"dcmjax {args.command}: error: {e}", file=sys.stderr)
     return 2
   except KeyboardInterrupt as e:

@@ -286,7 +286,7 @@ def test_the_loss_ranks_gains_as_the_held_out_map_does():
   """Spearman's ρ between −loss on the training pushes and the share of the held-out map
   recovered, over gain sets scattered about the paper's (a small map here; the docs give
   the full one's)."""
-  r = tune.surrogate_ranking("lip", samples=10, n=16, directions=6,
+  r = tune.surrogate_ranking("lip", samples=10, directions=6,
                              magnitudes=(150.0, 250.0, 350.0))
   assert len(r["recovered"]) == 10 and len(set(r["recovered"])) >= 4
   print(r["spearman_loss"], r["spearman_capture"], r["recovered"])
@@ -295,3 +295,28 @@ def test_the_loss_ranks_gains_as_the_held_out_map_does():
   assert tune.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
   with pytest.raises(ValueError, match="samples"):
     tune.surrogate_ranking("lip", samples=2)
+
+
+def test_baselines_without_evosax_say_how_to_install_it(monkeypatch, tmp_path):
+  """Before any rollout: one line naming the extra."""
+  import sys
+  monkeypatch.setitem(sys.modules, "evosax.algorithms", None)  # the import fails
+  with pytest.raises(ImportError, match=r'pip install "dcmjax\[baselines\]"'):
+    tune.run("lip", str(tmp_path / "t"), baselines=True)
+  from dcmjax import cli
+  assert cli.main(["tune", "--baselines", "--out", str(tmp_path / "t")]) == 2
+  assert not (tmp_path / "t").exists()
+
+
+def test_the_held_out_map_is_drawn_apart_from_training():
+  pushes = tune.heldout_map(seed=0)
+  assert pushes.shape == (24 * 16, 4)
+  np.testing.assert_allclose(np.unique(pushes[:, 0]), np.linspace(25.0, 400.0, 16))
+  np.testing.assert_allclose(np.unique(pushes[:, 1]), np.arange(24) * 15.0)
+  d = tune.PushDistribution()
+  assert np.all((pushes[:, 2] >= d.onset[0]) & (pushes[:, 2] <= d.onset[1]))
+  assert np.all((pushes[:, 3] >= d.duration[0]) & (pushes[:, 3] <= d.duration[1]))
+  for stream in (0, 1):  # neither the training pushes nor the held-out loss's
+    other = tune.sample_pushes(len(pushes), 0, stream)
+    assert not np.any(np.isin(pushes[:, 2:], other[:, 2:]))
+  np.testing.assert_array_equal(tune.heldout_map(seed=0), pushes)  # seeded

@@ -22,10 +22,12 @@ over the horizon T (means over its N = T/dt control steps; x-y throughout):
   J_vrp  = (1/T)∫ |l̇_a / (m g)|² dt       1   effort: the horizontal momentum rate
                                               the plant realised (the commanded
                                               l̇_r = mω²(x − r_vrp) of Eq. 6 within
-                                              its limits), in body weights; w = 10;
+                                              its limits), in body weights, each
+                                              axis within ±3; w = 10;
   J_cop  = (1/T)∫ |r_cmp − r_cop|² dt      m²  CoP effort: the realised CMP's offset
                                               from the CoP, the torque about the CoM
-                                              (Eq. 4: [τ_y, −τ_x]/(mg)); w = 1e4 /m²;
+                                              (Eq. 4: [τ_y, −τ_x]/(mg)), each axis
+                                              within ±0.5 m; w = 1e4 /m²;
   J_step = Σ_k |p_k − p_k⁻|²               m²  step length: each footstep p_k against
                                               where that foot stood; w = 10 /m².
 
@@ -38,7 +40,7 @@ w·m, and its gradient moves the gains towards keeping the DCM capturable.
 Over a distribution of pushes and their timing (`PushDistribution`) the mean
 is a smoothed count of the pushes not captured, weighted by how far they
 miss. A rollout that diverged is frozen about `loop.Limits.fall_distance`
-out, where m barely depends on the gains.
+out, where m barely depends on the gains; m is capped there (1 m).
 
 After a fall (`dcmjax.loop.fall_reason`) J_dcm, J_vrp and J_cop stop
 accumulating. `Weights` holds the weights, `LossConfig` s. The DOB's
@@ -69,11 +71,17 @@ from dcmjax.tune.params import Gains, as_gains, from_controller, to_controller
 from dcmjax.tune.problem import Problem, Terms, Weights, make_problem, model_defaults
 
 
-def capture_margin(robot, obs, support):
+EFFORT_CAP = (3.0, 0.5)  # per axis: the momentum rate in body weights, the CMP-CoP offset in m
+
+
+def capture_margin(robot, obs, support, cap=loop.Limits().fall_distance):
   """m: the DCM's signed distance beyond the support polygon grown by the CMP box, P ⊕ B
-  (`polygon.box_distance`; ≤ 0 where the feet can hold it without a step)."""
+  (`polygon.box_distance`; ≤ 0 where the feet can hold it without a step), at most `cap`
+  (m; a fall's distance; also where the DCM is not finite, as for a humanoid falling
+  with ω = √((g + z̈)/z) near 0)."""
   xi = dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0])
-  return polygon.box_distance(xi[:2], support, robot.cmp_offset_max)
+  m = polygon.box_distance(xi[:2], support, robot.cmp_offset_max)
+  return jnp.where(m < cap, m, cap)
 
 
 def _step_lengths(feet, step_foot, step_pos):
@@ -101,9 +109,12 @@ def _simulate(problem: Problem, params: controller.ControllerParams):
     state, rec = loop.step(plant, params, state, loop.masked, problem.replan)
     alive = ~rec.fell  # the effort and error terms stop at a fall
     sq = lambda x: jnp.where(alive, jnp.sum(x[:, :2] ** 2, axis=-1), 0.0)
+    # The effort terms per axis at most EFFORT_CAP: a humanoid's contact forces can spike
+    # in the control step before a collapse is seen.
+    capped = lambda x, cap: jnp.clip(x[:, :2], -cap, cap)
     acc = Terms(capture=acc.capture, dcm=acc.dcm + sq(rec.xi_ref - rec.xi),
-                vrp=acc.vrp + sq(rec.realised_rate * weight),
-                cop=acc.cop + sq(rec.cmp - rec.cop), step=acc.step)
+                vrp=acc.vrp + sq(capped(rec.realised_rate * weight, EFFORT_CAP[0])),
+                cop=acc.cop + sq(capped(rec.cmp - rec.cop, EFFORT_CAP[1])), step=acc.step)
     return (state, acc), None
 
   if problem.remat:
@@ -158,19 +169,26 @@ def objective(problem: Problem, gains) -> jax.Array:
 @jax.jit
 def _derivatives(problem: Problem, gains: Gains, directions):
   """(loss, (D,) its derivatives along the rows of `directions` (D, P) in the flat natural
-  parameters, Terms, Outcome): forward mode, D tangents carried through one rollout."""
+  parameters, Terms, Outcome, (B,) bool: the scenarios whose derivative is finite):
+  forward mode, D tangents carried through one rollout.
+
+  A scenario whose derivative is not finite along some direction (a humanoid falling
+  through its contact model: the state finite, its tangent not) is left out of that
+  derivative's mean, not of the loss."""
   flat, unravel = ravel_pytree(gains)
 
-  def loss(x):
+  def per_scenario(x):
     terms, outcome = _simulate(problem, to_controller(problem.base, unravel(x),
                                                       problem.smoothing))
-    return total(problem.weights, terms), (terms, outcome)
+    return sum(w * t for w, t in zip(problem.weights, terms)), (terms, outcome)
 
   def along(v):
-    return jax.jvp(loss, (flat,), (v,), has_aux=True)
+    return jax.jvp(per_scenario, (flat,), (v,), has_aux=True)
 
-  value, slopes, aux = jax.vmap(along, out_axes=(None, 0, None))(directions)
-  return value, slopes, *aux
+  values, slopes, aux = jax.vmap(along, out_axes=(None, 0, None))(directions)  # (B,), (D, B)
+  finite = jnp.isfinite(slopes)
+  slopes = jnp.sum(jnp.where(finite, slopes, 0.0), axis=1) / values.shape[0]
+  return jnp.mean(values), slopes, *aux, jnp.all(finite, axis=0)
 
 
 def loss_and_grad(problem: Problem, gains, free=None):
@@ -187,8 +205,8 @@ def loss_and_grad(problem: Problem, gains, free=None):
     free = np.ones(flat.size, bool) if free is None else np.asarray(free, bool)
     directions = jnp.asarray(np.eye(flat.size)[free], flat.dtype)
     # Forward mode needs no checkpoints.
-    value, slopes, terms, outcome = _derivatives(dataclasses.replace(problem, remat=False),
-                                                 gains, directions)
+    value, slopes, terms, outcome, _ = _derivatives(dataclasses.replace(problem, remat=False),
+                                                    gains, directions)
     grad = jnp.zeros_like(flat).at[np.flatnonzero(free)].set(slopes)
     return value, unravel(grad), terms, outcome
 

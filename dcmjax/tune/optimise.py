@@ -167,6 +167,16 @@ def random_search(f, lo, hi, theta0, evaluations: int, seed: int = 0, progress=F
   return record.result()
 
 
+def evosax_cma_es():
+  """evosax's `CMA_ES` class; ImportError saying how to install it where it is missing."""
+  try:
+    from evosax.algorithms import CMA_ES
+  except ImportError:
+    raise ImportError('CMA-ES: needs evosax, the JAX evolution-strategies library: '
+                      'pip install "dcmjax[baselines]"') from None
+  return CMA_ES
+
+
 def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0.15,
            population: int | None = None, progress=False):
   """CMA-ES (Hansen, "The CMA evolution strategy: a tutorial", 2016), evosax's
@@ -179,11 +189,7 @@ def cma_es(f, lo, hi, theta0, evaluations: int, seed: int = 0, sigma0: float = 0
   generation may be cut short by the budget of `evaluations` (and is then not told).
   Needs evosax: `pip install "dcmjax[baselines]"`.
   """
-  try:
-    from evosax.algorithms import CMA_ES
-  except ImportError:
-    raise ImportError('cma_es: needs evosax, the JAX evolution-strategies library: '
-                      'pip install "dcmjax[baselines]"') from None
+  CMA_ES = evosax_cma_es()
   lo, hi = np.asarray(lo, float), np.asarray(hi, float)
   n, width = len(lo), hi - lo
   lam = population or 4 + int(3 * math.log(n))

@@ -12,7 +12,7 @@ import numpy as np
 from dcmjax import controller
 from dcmjax.tune.check import CHECK_HORIZON, MAP_DIRECTIONS, MAP_MAGNITUDES, check, heldout_map
 from dcmjax.tune.loss import terms_at, total
-from dcmjax.tune.optimise import History, baseline, fit
+from dcmjax.tune.optimise import History, baseline, evosax_cma_es, fit
 from dcmjax.tune.params import from_controller, gains_dict, to_controller
 from dcmjax.tune.problem import (DEFAULTS, PushDistribution, Terms, make_problem,
                                  model_defaults)
@@ -160,8 +160,10 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
   defaults = model_defaults(model)
   if steps < 1:
     raise ValueError(f"steps: must be ≥ 1, got {steps}")
-  if baselines and not (isinstance(evaluations, int) and evaluations >= 1):
-    raise ValueError(f"evaluations: must be an integer ≥ 1, got {evaluations!r}")
+  if baselines:
+    if not (isinstance(evaluations, int) and evaluations >= 1):
+      raise ValueError(f"evaluations: must be an integer ≥ 1, got {evaluations!r}")
+    evosax_cma_es()  # installed, before any long computation
   check_on = (check_on,) if isinstance(check_on, str) else tuple(check_on)
   for other in check_on:
     if other not in DEFAULTS:
