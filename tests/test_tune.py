@@ -290,7 +290,7 @@ def test_the_loss_ranks_gains_as_the_held_out_map_does():
                              magnitudes=(150.0, 250.0, 350.0))
   assert len(r["recovered"]) == 10 and len(set(r["recovered"])) >= 4
   print(r["spearman_loss"], r["spearman_capture"], r["recovered"])
-  assert r["spearman_capture"] >= 0.45 and r["spearman_loss"] >= 0.45  # 0.56, 0.62 here
+  assert r["spearman_capture"] >= 0.8 and r["spearman_loss"] >= 0.8  # 0.97 both, here
   assert tune.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
   assert tune.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
   with pytest.raises(ValueError, match="samples"):
@@ -320,3 +320,11 @@ def test_the_held_out_map_is_drawn_apart_from_training():
     other = tune.sample_pushes(len(pushes), 0, stream)
     assert not np.any(np.isin(pushes[:, 2:], other[:, 2:]))
   np.testing.assert_array_equal(tune.heldout_map(seed=0), pushes)  # seeded
+
+
+def test_bad_comparison_input(tmp_path):
+  with pytest.raises(ValueError, match="evaluations: must be an integer ≥ 8"):
+    tune.run("lip", str(tmp_path / "t"), baselines=True, evaluations=5)
+  with pytest.raises(ValueError, match="seeds"):
+    tune.run("lip", str(tmp_path / "t"), baselines=True, seeds=())
+  assert not (tmp_path / "t").exists()

@@ -169,8 +169,7 @@ def objective(problem: Problem, gains) -> jax.Array:
 @jax.jit
 def _derivatives(problem: Problem, gains: Gains, directions):
   """(loss, (D,) its derivatives along the rows of `directions` (D, P) in the flat natural
-  parameters, Terms, Outcome, (B,) bool: the scenarios whose derivative is finite):
-  forward mode, D tangents carried through one rollout.
+  parameters, Terms, Outcome): forward mode, D tangents carried through one rollout.
 
   A scenario whose derivative is not finite along some direction (a humanoid falling
   through its contact model: the state finite, its tangent not) is left out of that
@@ -186,9 +185,8 @@ def _derivatives(problem: Problem, gains: Gains, directions):
     return jax.jvp(per_scenario, (flat,), (v,), has_aux=True)
 
   values, slopes, aux = jax.vmap(along, out_axes=(None, 0, None))(directions)  # (B,), (D, B)
-  finite = jnp.isfinite(slopes)
-  slopes = jnp.sum(jnp.where(finite, slopes, 0.0), axis=1) / values.shape[0]
-  return jnp.mean(values), slopes, *aux, jnp.all(finite, axis=0)
+  slopes = jnp.sum(jnp.where(jnp.isfinite(slopes), slopes, 0.0), axis=1) / values.shape[0]
+  return jnp.mean(values), slopes, *aux
 
 
 def loss_and_grad(problem: Problem, gains, free=None):
@@ -205,8 +203,8 @@ def loss_and_grad(problem: Problem, gains, free=None):
     free = np.ones(flat.size, bool) if free is None else np.asarray(free, bool)
     directions = jnp.asarray(np.eye(flat.size)[free], flat.dtype)
     # Forward mode needs no checkpoints.
-    value, slopes, terms, outcome, _ = _derivatives(dataclasses.replace(problem, remat=False),
-                                                    gains, directions)
+    value, slopes, terms, outcome = _derivatives(dataclasses.replace(problem, remat=False),
+                                                 gains, directions)
     grad = jnp.zeros_like(flat).at[np.flatnonzero(free)].set(slopes)
     return value, unravel(grad), terms, outcome
 

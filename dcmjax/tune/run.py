@@ -161,8 +161,11 @@ def run(model: str = "lip", out_dir: str = "tune", steps: int = 20, seed: int = 
   if steps < 1:
     raise ValueError(f"steps: must be ≥ 1, got {steps}")
   if baselines:
-    if not (isinstance(evaluations, int) and evaluations >= 1):
-      raise ValueError(f"evaluations: must be an integer ≥ 1, got {evaluations!r}")
+    if not (isinstance(evaluations, int) and evaluations >= 8):
+      raise ValueError(f"evaluations: must be an integer ≥ 8 (the gradient method's first "
+                       f"step and trigger-margin scan), got {evaluations!r}")
+    if not seeds or not all(isinstance(s, int) for s in seeds):
+      raise ValueError(f"seeds: expected a non-empty list of integers, got {seeds!r}")
     evosax_cma_es()  # installed, before any long computation
   check_on = (check_on,) if isinstance(check_on, str) else tuple(check_on)
   for other in check_on:
