@@ -17,6 +17,7 @@ F64 = jnp.float64
 # held without a step, one reactive step, a hard push that falls.
 PUSHES = [(60.0, 30.0, 0.1, 0.2), (170.0, 10.0, 0.1, 0.25), (600.0, 200.0, 0.1, 0.3)]
 HELD, STEPS, FALLS = range(3)
+MAP = (6, (150.0, 250.0, 350.0))  # a small held-out map: directions, magnitudes (N)
 
 
 @pytest.fixture(scope="module")
@@ -181,8 +182,9 @@ def test_fit_lowers_the_loss_and_keeps_the_bounds():
 
 def test_run_writes_gains_and_results(tmp_path):
   out = str(tmp_path / "tune")
+  # The held-out map of the ranking test below: one compiled program for both.
   tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=9,
-           seeds=(0, 1), directions=3, magnitudes=(50.0, 600.0), progress=False)
+           seeds=(0, 1), directions=MAP[0], magnitudes=MAP[1], progress=False)
   for name in ("gains.json", "result.json", "loss.png", "compare.png"):
     assert os.path.getsize(os.path.join(out, name)) > 0, name
   with open(os.path.join(out, "result.json")) as f:
@@ -193,12 +195,13 @@ def test_run_writes_gains_and_results(tmp_path):
   # θ0, the 6-point trigger-margin scan and 2 steps: 9 batches of 3.
   assert saved["rollouts"] == 27 and saved["train_final"] <= saved["train_initial"]
   held = saved["heldout_map"]
-  assert held["directions"] == 3 and held["magnitudes_N"] == [50.0, 600.0]
-  assert len(held["onsets_s"]) == len(held["durations_s"]) == 6
+  assert held["directions"] == 6 and held["magnitudes_N"] == list(MAP[1])
+  assert len(held["onsets_s"]) == len(held["durations_s"]) == 18
   for name in ("paper", "tuned"):
     assert set(held[name]) == {"recovered", "rms_dcm_error_m", "falls"}
-    # 50 N is held, 600 N falls, in every direction.
-    assert held[name]["recovered"] == 0.5 and held[name]["falls"] == 3
+    # Some pushes are recovered, some fall, none does both.
+    recovered, falls = round(18 * held[name]["recovered"]), held[name]["falls"]
+    assert 0 < recovered < 18 and 0 < falls <= 18 - recovered
   c = saved["comparison"]
   assert c["target"] == "CMA-ES's best held-out value" and c["seeds"] == [0, 1]
   for key in ("gradient", "cmaes", "random"):
@@ -286,8 +289,7 @@ def test_the_loss_ranks_gains_as_the_held_out_map_does():
   """Spearman's ρ between −loss on the training pushes and the share of the held-out map
   recovered, over gain sets scattered about the paper's (a small map here; the docs give
   the full one's)."""
-  r = tune.surrogate_ranking("lip", samples=10, directions=6,
-                             magnitudes=(150.0, 250.0, 350.0))
+  r = tune.surrogate_ranking("lip", samples=10, directions=MAP[0], magnitudes=MAP[1])
   assert len(r["recovered"]) == 10 and len(set(r["recovered"])) >= 4
   print(r["spearman_loss"], r["spearman_capture"], r["recovered"])
   assert r["spearman_capture"] >= 0.8 and r["spearman_loss"] >= 0.8  # 0.97 both, here
