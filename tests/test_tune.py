@@ -182,7 +182,7 @@ def test_fit_lowers_the_loss_and_keeps_the_bounds():
 
 def test_run_writes_gains_and_results(tmp_path):
   out = str(tmp_path / "tune")
-  # The held-out map of the ranking test below: one compiled program for both.
+  # The held-out map of the ranking test below and of the cross-check: one program.
   tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=9,
            seeds=(0, 1), directions=MAP[0], magnitudes=MAP[1], progress=False)
   for name in ("gains.json", "result.json", "loss.png", "compare.png"):
@@ -285,10 +285,11 @@ def test_bad_tuning_input():
     tune.fit(problem, params0, steps=0)
 
 
+@pytest.mark.slow
 def test_the_loss_ranks_gains_as_the_held_out_map_does():
   """Spearman's ρ between −loss on the training pushes and the share of the held-out map
   recovered, over gain sets scattered about the paper's (a small map here; the docs give
-  the full one's)."""
+  the full one's). Marked slow: its two programs compile for most of a minute."""
   r = tune.surrogate_ranking("lip", samples=10, directions=MAP[0], magnitudes=MAP[1])
   assert len(r["recovered"]) == 10 and len(set(r["recovered"])) >= 4
   print(r["spearman_loss"], r["spearman_capture"], r["recovered"])
@@ -330,3 +331,19 @@ def test_bad_comparison_input(tmp_path):
   with pytest.raises(ValueError, match="seeds"):
     tune.run("lip", str(tmp_path / "t"), baselines=True, seeds=())
   assert not (tmp_path / "t").exists()
+
+
+def test_check_a_gains_file_on_the_other_plant(tmp_path):
+  """The cross-check: a gains.json checked on the reduced-order model beside the paper's
+  gains (the humanoid's check runs in tests/test_tune_humanoid.py)."""
+  path = tmp_path / "gains.json"
+  path.write_text(json.dumps({"gains": {"k_xi": [3.0, 3.0, 7.5]}, "dob": {"smoothing": 1.0}}))
+  result = tune.check_gains_file(str(path), "lip", directions=MAP[0], magnitudes=MAP[1])
+  assert set(result) >= {"paper", "gains", "model", "horizon_s", "heldout_map"}
+  for name in ("paper", "gains"):
+    assert 0.0 <= result[name]["recovered"] <= 1.0
+    assert np.isfinite(result[name]["rms_dcm_error_m"])
+  assert result["paper"]["rms_dcm_error_m"] != result["gains"]["rms_dcm_error_m"]
+  (tmp_path / "bad.json").write_text('{"gains": {"k_xi": [1, NaN, 3]}}')
+  with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):
+    tune.check_gains_file(str(tmp_path / "bad.json"), "humanoid")

@@ -211,19 +211,3 @@ def test_bad_loss_input(standing):
     loss(bad)
   with pytest.raises(ValueError, match=r"Q: expected shape"):
     loss(params0._replace(Q=jnp.ones(3)))
-
-
-def test_check_a_gains_file_on_the_other_plant(tmp_path):
-  """The cross-check: a gains.json checked on the reduced-order model (cheap here; the
-  humanoid's check runs in the `run` test)."""
-  path = tmp_path / "gains.json"
-  path.write_text(json.dumps({"gains": {"k_xi": [3.0, 3.0, 7.5]}, "dob": {"smoothing": 1.0}}))
-  result = tune.check_gains_file(str(path), "lip", directions=2, magnitudes=(50.0,),
-                                 horizon=1.0)
-  assert set(result) >= {"paper", "gains", "model", "horizon_s", "heldout_map"}
-  for name in ("paper", "gains"):
-    assert 0.0 <= result[name]["recovered"] <= 1.0
-    assert np.isfinite(result[name]["rms_dcm_error_m"])
-  (tmp_path / "bad.json").write_text('{"gains": {"k_xi": [1, NaN, 3]}}')
-  with pytest.raises(ValueError, match=r"gains\.k_xi: contains NaN"):
-    tune.check_gains_file(str(tmp_path / "bad.json"), "humanoid")

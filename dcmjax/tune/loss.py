@@ -77,8 +77,7 @@ EFFORT_CAP = (3.0, 0.5)  # per axis: the momentum rate in body weights, the CMP-
 def capture_margin(robot, obs, support, cap=loop.Limits().fall_distance):
   """m: the DCM's signed distance beyond the support polygon grown by the CMP box, P ⊕ B
   (`polygon.box_distance`; ≤ 0 where the feet can hold it without a step), at most `cap`
-  (m; a fall's distance; also where the DCM is not finite, as for a humanoid falling
-  with ω = √((g + z̈)/z) near 0)."""
+  (m, a fall's distance; `cap` also where it is not finite)."""
   xi = dcm.dcm(obs.com, obs.com_vel, controller.observed_omega(obs)[0])
   m = polygon.box_distance(xi[:2], support, robot.cmp_offset_max)
   return jnp.where(m < cap, m, cap)
