@@ -114,8 +114,9 @@ def test_gradient_matches_central_differences(problem64):
       assert g == 0.0, n
 
 
-def test_default_loss_is_a_pure_scalar_function_of_the_natural_gains():
-  loss, params0 = tune.make_loss("lip")
+def test_the_loss_is_a_pure_scalar_function_of_the_natural_gains():
+  # The problem of the fit test below (one compiled program for both).
+  loss, params0 = tune.make_loss("lip", scenarios=PUSHES, horizon=1.0)
   paper = controller.default_params()
   assert isinstance(params0, tune.Gains)
   np.testing.assert_array_equal(params0.gains.k_xi, paper.gains.k_xi)
