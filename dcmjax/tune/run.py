@@ -18,24 +18,28 @@ from dcmjax.tune.problem import (DEFAULTS, PushDistribution, Terms, make_problem
                                  model_defaults)
 from dcmjax.tune.space import search_space
 
-def _plot_loss(hist: History, path: str, title: str, heldout):
+def _plot(path: str, title: str, ylabel: str, draw, figsize, **scales):
+  """One figure against rollouts: `draw(ax)` the curves, then labels, legend, file."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-  ax.plot(hist.rollouts, hist.loss, ".", color="tab:blue", alpha=0.3, ms=3)
-  ax.plot(hist.rollouts, hist.best, "-", color="tab:blue",
-          label="gradient (Adam) + trigger search: best so far")
-  ax.plot(heldout[0], heldout[1], "s", color="k", mfc="none",
-          label="held-out loss (paper gains, tuned)")
-  ax.set_xlabel("rollouts")
-  ax.set_ylabel("loss")
-  ax.set_yscale("log")
-  ax.set_title(title)
+  fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
+  draw(ax)
+  ax.set(xlabel="rollouts", ylabel=ylabel, title=title, **scales)
   ax.legend(fontsize=8)
   fig.savefig(path, dpi=110)
   plt.close(fig)
+
+
+def _plot_loss(hist: History, path: str, title: str, heldout):
+  def draw(ax):
+    ax.plot(hist.rollouts, hist.loss, ".", color="tab:blue", alpha=0.3, ms=3)
+    ax.plot(hist.rollouts, hist.best, "-", color="tab:blue",
+            label="gradient (Adam) + trigger search: best so far")
+    ax.plot(heldout[0], heldout[1], "s", color="k", mfc="none",
+            label="held-out loss (paper gains, tuned)")
+  _plot(path, title, "loss", draw, (7, 4.5), yscale="log")
 
 
 COLORS = {"gradient": "tab:blue", "cma-es": "tab:orange", "random": "tab:green"}
@@ -45,26 +49,18 @@ LABELS = {"gradient": "gradient (Adam) + trigger search", "cma-es": "CMA-ES (evo
 
 def _plot_comparison(curves: dict, targets, path: str, title: str):
   """Held-out loss of each method's best-so-far gains against rollouts, per seed."""
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  fig, ax = plt.subplots(figsize=(7.5, 4.8), constrained_layout=True)
   styles = ("-", "--", ":")
-  for method, runs in curves.items():
-    for k, (rollouts, values) in enumerate(runs):
-      ax.step(rollouts, np.minimum.accumulate(values), where="post", color=COLORS[method],
-              ls=styles[k % 3], label=LABELS[method] if k == 0 else None)
-  for k, target in enumerate(targets):
-    ax.axhline(target, color="tab:orange", ls=styles[k % 3], lw=0.8, alpha=0.6,
-               label="CMA-ES's best held-out value, per seed" if k == 0 else None)
-  ax.set_xscale("log")
-  ax.set_xlabel("rollouts")
-  ax.set_ylabel("held-out loss of the best gains so far")
-  ax.set_title(title)
-  ax.legend(fontsize=8)
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+
+  def draw(ax):
+    for method, runs in curves.items():
+      for k, (rollouts, values) in enumerate(runs):
+        ax.step(rollouts, np.minimum.accumulate(values), where="post", color=COLORS[method],
+                ls=styles[k % 3], label=LABELS[method] if k == 0 else None)
+    for k, target in enumerate(targets):
+      ax.axhline(target, color="tab:orange", ls=styles[k % 3], lw=0.8, alpha=0.6,
+                 label="CMA-ES's best held-out value, per seed" if k == 0 else None)
+  _plot(path, title, "held-out loss of the best gains so far", draw, (7.5, 4.8),
+        xscale="log")
 
 
 def _heldout_curve(hist: History, space, heldout):
