@@ -368,7 +368,7 @@ def main():
         f"(full / bare ≥ 0.25).")
   print(f"- Full: `rollout.rollout(plant, params, scenarios, horizon)` with "
         f"`envs.make(\"lip\", dt={dt:g})`, `controller.default_params()` "
-        f"({dtype.name}) and rollout's defaults (max_steps 2, group max(8, B/16), keys "
+        f"({dtype.name}) and rollout's defaults (max_steps 2, group `default_group`, keys "
         f"0..B−1 made in each call), blocked on with `jax.block_until_ready`. Its first call "
         f"compiles and runs once; compile ≈ first − median. Bare: `jit(lax.scan)` of "
         f"vmapped `tracking.dcm_pi` (x-y gains, reference at rest at the feet's centre) and "

@@ -227,7 +227,7 @@ def needs_step(robot: Robot, params: ControllerParams, state: ControllerState,
   margin = params.trigger_margin
   grown = robot.cmp_offset_max + jnp.where(state.stepping, margin, 0.0)
   outside = (polygon.box_distance(xi, support, grown) > 0) | (
-      ~state.stepping & (polygon.signed_distance(xi, support) > margin))
+      ~state.stepping & polygon.farther_than(xi, support, margin))
   # No new step during a swing, whatever the contact sensing says (a humanoid's
   # swing foot leaves the ground a few control steps after lift-off is commanded).
   swinging = state.stepping & (obs.t - state.start < state.swing)

@@ -7,6 +7,7 @@ zero-length edge, which every function here treats as absent, so no mask has
 to reach the maths.
 """
 
+import functools
 from typing import Sequence
 
 import jax.numpy as jnp
@@ -128,14 +129,25 @@ def box_distance(point, corners, half):
     corners: (N, 2) counter-clockwise convex polygon (repeats allowed), m.
     half: (2,) the box's half-widths, ≥ 0, m.
   """
-  beyond = jnp.max(jnp.maximum(jnp.min(corners, 0) - half - point,
-                               point - jnp.max(corners, 0) - half))
+  rows = [corners[..., i, :] for i in range(corners.shape[-2])]
+  lo, hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
+  box = jnp.maximum(lo - half - point, point - hi - half)
+  beyond = jnp.maximum(box[..., 0], box[..., 1])
   for start, edge, len2 in _each_edge(corners):
-    normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1) / jnp.where(
-        len2 > 0, jnp.sqrt(len2), 1.0)[..., None]
-    out = _dot(normal, point - start) - _dot(jnp.abs(normal), half)
+    inv = 1.0 / jnp.where(len2 > 0, jnp.sqrt(len2), 1.0)
+    nx, ny = edge[..., 1] * inv, -edge[..., 0] * inv     # the outward unit normal
+    offset = point - start
+    out = (nx * offset[..., 0] + ny * offset[..., 1]
+           - jnp.abs(nx) * half[..., 0] - jnp.abs(ny) * half[..., 1])
     beyond = jnp.maximum(beyond, jnp.where(len2 > 0, out, -jnp.inf))
   return beyond
+
+
+def farther_than(point, corners, margin):
+  """bool: `point` lies more than `margin` (m, ≥ 0) outside the polygon, i.e.
+  `signed_distance(point, corners) > margin`, without the inside depth or a square root."""
+  offset = point - project(point, corners)
+  return _dot(offset, offset) > margin * margin
 
 
 def cop_weights(point, corners):

@@ -71,6 +71,16 @@ def cast(tree, dtype):
   return jax.tree.map(lambda x: jnp.asarray(x, dtype) if floating(x) else x, tree)
 
 
+def default_group(batch: int) -> int:
+  """The rows whose step QPs `rollout` solves at once, by default: 32 on a CPU, where the
+  work grows with the rows solved and a step starts in a few rows of a control step at a
+  time (on the 100 × 100 push map 32 is 1.4× faster than B/16); on an accelerator, where
+  a loop iteration costs more than its rows, B/16, at least 8."""
+  if jax.default_backend() == "cpu":
+    return min(32, batch)
+  return max(8, batch // 16)
+
+
 @functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record", "replan"))
 def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record, replan):
   dispatch = loop.gathered(group)
@@ -98,7 +108,7 @@ def rollout(plant, params: controller.ControllerParams, scenarios: Scenario,
     horizon: s; runs round(horizon / dt) control steps.
     keys: (B,) PRNG keys for the measurement noise (default: keys 0..B−1).
     max_steps: static, the most steps a rollout may take.
-    group: static, QPs solved at once (default: B/16, at least 8).
+    group: static, rows whose step QPs are solved at once (default: `default_group`).
     record: static; also return a `Record` with a (B, steps) leading shape.
     replan: static; re-solve the footstep during each swing
       (`controller.replan_step`); None: the plant's default (`plant.replan`).
@@ -125,7 +135,7 @@ def rollout(plant, params: controller.ControllerParams, scenarios: Scenario,
   params = cast(params, robot.mass.dtype)
   if keys is None:
     keys = jax.vmap(jax.random.key)(jnp.arange(batch))
-  group = max(8, batch // 16) if group is None else int(group)
+  group = default_group(batch) if group is None else int(group)
   group = min(group, batch)
   replan = plant.replan if replan is None else bool(replan)
   return _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record,
