@@ -142,9 +142,16 @@ def _watch(robot, limits, ctrl_before, mon, ctrl, plant_state) -> Monitor:
 
 
 def _rows(mask, new, old):
-  """Per row of a leading batch axis: `new` where mask, else `old`."""
-  return jax.tree.map(lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                      new, old)
+  """Per row of a leading batch axis: `new` where mask, else `old`. A leaf without the
+  batch axis is `new`'s: MJX-Warp keeps its contact buffers (sized for all of its worlds,
+  more rows than robots, rewritten every physics step) outside the batch."""
+  n = mask.shape[0]
+
+  def pick(a, b):
+    if a.ndim == 0 or a.shape[0] != n:
+      return a
+    return jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+  return jax.tree.map(pick, new, old)
 
 
 def gathered(group: int):

@@ -1,5 +1,7 @@
 """MJX-Warp against MJX-JAX and MuJoCo C: the mass matrix, and the full stack's
-closed loop on the humanoid. Warp runs on the CPU too (slowly), so this runs in CI."""
+closed loop on the humanoid. Warp runs on the CPU too (about 2 minutes here); the file runs
+where warp-lang is installed (`pip install ".[test,warp]"`), which the default test install
+leaves out."""
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +32,7 @@ def test_full_m_is_mujoco_c_mass_matrix(impl):
   """Dense (MJX-JAX) and sparse (MJX-Warp) storage give C's mj_fullM at a bent pose."""
   env = humanoid.HumanoidEnv(impl=impl, worlds=1 if impl == "warp" else None)
   qpos = env.stand_qpos.copy()
-  qpos[env.idx.qadr] += 0.2 * np.sin(np.arange(12))
+  qpos[env.idx.qadr] += 0.2 * np.sin(np.arange(len(env.idx.qadr)))
   with jax.enable_x64(False):
     d = env.reset(jax.random.key(0), quiet_stance(push.push(0.0, 0.0, 0.0, 1.0))).data
     d = d.replace(qpos=jnp.asarray(qpos, jnp.float32))
@@ -44,10 +46,10 @@ def test_full_m_is_mujoco_c_mass_matrix(impl):
 
 @pytest.fixture(scope="module")
 def rollouts():
-  """A 0.6 s full-stack rollout of two pushes (40 N sideways, 140 N forward: it steps)
+  """A 0.6 s full-stack rollout of two pushes (40 N sideways, 250 N forward: it steps)
   under each implementation."""
   pushes = [push.make_schedule([40.0, 0.0], [1.2, 0.0], [0.1, 0.0], [0.25, 1.0]),
-            push.make_schedule([140.0, 0.0], [0.0, 0.0], [0.1, 0.0], [0.25, 1.0])]
+            push.make_schedule([250.0, 0.0], [0.0, 0.0], [0.1, 0.0], [0.25, 1.0])]
   scen = jax.tree.map(lambda *x: jnp.stack(x), *[quiet_stance(p) for p in pushes])
   out = {}
   with jax.enable_x64(False):
@@ -66,7 +68,7 @@ def test_warp_closed_loop_matches_jax(rollouts):
   np.testing.assert_allclose(wp.com, jx.com, atol=2e-4)          # m
   np.testing.assert_allclose(wp.xi, jx.xi, atol=1e-3)            # m
   np.testing.assert_array_equal(wp.contact, jx.contact)
-  assert not jx.contact[1, -1].all(), "the 140 N push should have lifted a foot"
+  assert not jx.contact[1, -1].all(), "the 250 N push should have lifted a foot"
   # the pushes moved the robots: the comparison is not of two robots at rest
   assert np.abs(jx.com[:, -1, :2] - jx.com[:, 0, :2]).max() > 0.02
 
