@@ -72,10 +72,10 @@ def cast(tree, dtype):
 
 
 def default_group(batch: int) -> int:
-  """The rows whose step QPs `rollout` solves at once, by default: 32 on a CPU, where the
-  work grows with the rows solved and a step starts in a few rows of a control step at a
-  time (on the 100 × 100 push map 32 is 1.4× faster than B/16); on an accelerator, where
-  a loop iteration costs more than its rows, B/16, at least 8."""
+  """The rows whose step QPs `rollout` solves at once, by default. On a CPU 32: the work
+  grows with the rows solved, and a step starts in a few rows of a control step at a time
+  (on the 100 × 100 push map 32 beat B/16, 16, 64 and 128). On an accelerator, where a
+  loop iteration costs more than its rows, B/16, at least 8."""
   if jax.default_backend() == "cpu":
     return min(32, batch)
   return max(8, batch // 16)
