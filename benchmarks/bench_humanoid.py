@@ -23,6 +23,12 @@ Both run under the plant's JAX configuration (`plant.scope()`: x64 off).
 `--cache-check` also times the full stack's first call in two fresh
 processes sharing one new persistent compilation cache: cold, then warm.
 
+`--options` times MJX-JAX physics under cheaper solver settings (`OPTIONS`: constraint
+solver and line-search iterations, timestep and physics steps a control step) beside the
+model's own, each with its accuracy: the largest CoM distance, over the horizon, of one
+pushed robot under the same joint PD from MuJoCo C on the model's own settings in
+float64 (the reference; the model's own settings in MJX give MJX's float32 error).
+
   PYTHONPATH=. python benchmarks/bench_humanoid.py [--batches 1 64 512 4096] [--horizon 1.0]
       [--impls jax warp]
 """
@@ -47,6 +53,7 @@ from common import machine  # noqa: E402
 from dcmjax import controller, rollout  # noqa: E402
 from dcmjax.types import quiet_stance  # noqa: E402
 from envs import humanoid, push  # noqa: E402
+from envs.humanoid import model as humanoid_model  # noqa: E402
 
 
 def timed(fn, *args, repeats=3):
@@ -72,12 +79,9 @@ def physics(env, steps, batch):
   over scenarios, not over unused keys (a vmap over an input the body ignores computes
   one robot, not `batch`)."""
 
-  idx, stand = env.idx, jnp.asarray(env.stand_qpos, jnp.float32)
-
   def hold(state):  # N·m: a stiff joint PD with the bias forces
     d = state.data
-    return (300.0 * (stand[idx.qadr] - d.qpos[idx.qadr]) - 20.0 * d.qvel[idx.dadr]
-            + d.qfrc_bias[idx.dadr])
+    return hold_torques(env, d.qpos, d.qvel, d.qfrc_bias)
 
   @jax.jit
   def run(scen):
@@ -86,6 +90,71 @@ def physics(env, steps, batch):
       return jax.lax.fori_loop(0, steps, lambda _, s: env.step(s, hold(s)), state).obs.com
     return jax.vmap(one)(scen)
   return run, scenarios(batch)
+
+
+# (name, opt.iterations, opt.ls_iterations, opt.timestep s, physics steps a control step):
+# the model's own first; every variant keeps the 8 ms control step.
+OPTIONS = (("model's own", 4, 8, 0.004, 2), ("iterations 2", 2, 8, 0.004, 2),
+           ("iterations 1", 1, 8, 0.004, 2), ("ls_iterations 4", 4, 4, 0.004, 2),
+           ("timestep 8 ms", 4, 8, 0.008, 1))
+
+
+def hold_torques(env, qpos, qvel, bias):
+  """The joint PD of `physics` (N·m), for numpy or jax arrays."""
+  idx = env.idx
+  return (300.0 * (env.stand_qpos[idx.qadr] - qpos[idx.qadr]) - 20.0 * qvel[idx.dadr]
+          + bias[idx.dadr])
+
+
+def c_com_path(env, steps):
+  """(steps, 3) CoM after each control step: MuJoCo C (float64) on env's model, the joint
+  PD held over each control step, pushed as `scenarios`."""
+  model, idx = env.model, env.idx
+  data = mujoco.MjData(model)
+  mujoco.mj_resetDataKeyframe(model, data, idx.key)
+  mujoco.mj_forward(model, data)
+  sched = jax.tree.map(np.asarray, scenarios(1).push)
+  force = lambda t: np.asarray(push.force(jax.tree.map(lambda x: x[0], sched), t))
+  path, t = [], 0.0
+  for _ in range(steps):
+    data.ctrl[:] = 0.0
+    data.ctrl[idx.actuators] = hold_torques(env, data.qpos, data.qvel, data.qfrc_bias)
+    data.xfrc_applied[:] = 0.0
+    data.xfrc_applied[idx.pelvis, :3] = force(t)
+    for _ in range(env.substeps):
+      mujoco.mj_step(model, data)
+    t += env.dt
+    path.append(np.array(data.subtree_com[0]))
+  return np.array(path)
+
+
+def options_sweep(horizon, batch, repeats):
+  """Rows (name, physics env-steps/s, compile s, worst CoM distance from C's path m)."""
+  reference = humanoid.HumanoidEnv()
+  steps = int(round(horizon / reference.dt))
+  c_path = c_com_path(reference, steps)
+  rows = []
+  for name, iterations, ls_iterations, timestep, substeps in OPTIONS:
+    model = humanoid_model.load_model()
+    model.opt.iterations, model.opt.ls_iterations = iterations, ls_iterations
+    model.opt.timestep = timestep
+    env = humanoid.HumanoidEnv(model, substeps=substeps)
+    fn, arg = physics(env, steps, batch)
+    first, wall = timed(fn, arg, repeats=repeats)
+
+    @jax.jit
+    def path(scen):
+      state = env.reset(jax.random.key(0), jax.tree.map(lambda x: x[0], scen))
+      def body(state, _):
+        d = state.data
+        state = env.step(state, hold_torques(env, d.qpos, d.qvel, d.qfrc_bias))
+        return state, state.obs.com
+      return jax.lax.scan(body, state, None, length=steps)[1]
+    error = float(np.max(np.linalg.norm(np.asarray(path(arg)) - c_path, axis=1)))
+    rows.append((name, iterations, ls_iterations, timestep, substeps, batch * steps / wall,
+                 first - wall, error))
+    print(f"done: options {name}", file=sys.stderr, flush=True)
+  return rows
 
 
 def full_stack(plant, horizon, batch):
@@ -143,6 +212,9 @@ def main():
   parser.add_argument("--impls", nargs="+", default=["jax"], choices=humanoid.IMPLS,
                       help="MJX implementations to time (default: jax)")
   parser.add_argument("--cache-check", action="store_true")
+  parser.add_argument("--options", action="store_true",
+                      help="also time MJX-JAX physics under cheaper solver settings, with "
+                           "their accuracy against MuJoCo C (at the largest batch)")
   args = parser.parse_args()
   jax.config.update("jax_enable_x64", False)
   # The MJX-JAX plant: MuJoCo C steps its model, and its control step counts the horizon.
@@ -177,6 +249,19 @@ def main():
   for impl, batch, cp, rp, cf, rf, overhead, c_all, c_one in rows:
     print(f"| {impl} | {batch:,} | {rp:.3g} | {rf:.3g} | {100 * overhead:.0f}% | {c_all:.3g} | "
           f"{c_one:.3g} | {rf / c_all:.2f} | {cp:.0f}, {cf:.0f} |")
+  if args.options:
+    batch = max(args.batches)
+    print(f"\nMJX-JAX physics under other solver settings, batch {batch:,}, one 8 ms control "
+          "step each; CoM error: the largest distance, over the horizon, of one robot's CoM "
+          "from MuJoCo C's (float64, the model's own settings) under the same joint PD and "
+          "push\n")
+    print("| settings | iterations | ls_iterations | timestep (ms) | physics steps a control "
+          "step | MJX physics env-steps/s | compile (s) | CoM error from C (mm) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for name, it, ls, ts, sub, rate, compile_s, error in options_sweep(args.horizon, batch,
+                                                                       args.repeats):
+      print(f"| {name} | {it} | {ls} | {ts * 1e3:g} | {sub} | {rate:.3g} | {compile_s:.0f} | "
+            f"{error * 1e3:.2f} |")
   if args.cache_check:
     cold, warm = cache_check(args.horizon)
     print(f"\nfull stack, batch 64, first call in a fresh process: {cold:.1f} s with an empty "

@@ -478,6 +478,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   if config.space != "push":  # before `resolve` resets the plant (minutes for the humanoid)
     check_space(config, envs.make(config.model))
   given = config_json(config)  # what reruns it exactly: the plant made from the same keys
+  requested = config
   config, plant = resolve(config)
   params = check(config, plant)
   phases = config.swing + config.double_support + config.final_double_support
@@ -493,8 +494,11 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   text = config_json(config)
   digest = hashlib.sha256(text.encode()).hexdigest()[:16]
   chunk_dir = out + ".chunks"
+  # A plant whose buffers are sized for all the robots it steps together (MJX-Warp's
+  # contacts, for `max_batch` of them) is measured for the chunk size as made for one.
+  probe = lambda: plant if plant.max_batch is None else resolve(requested, max_batch=1)[1]
   manifest = _open_chunks(chunk_dir, digest, given, total,
-                          lambda: _chunk_size(config, plant, total), out)
+                          lambda: _chunk_size(config, probe(), total), out)
   size = manifest["chunk"]
   n_chunks = -(-total // size)
   rows = lambda c: min((c + 1) * size, total) - c * size
@@ -514,7 +518,7 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
     devices = jax.local_devices()
     padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
     if plant.max_batch is not None and padded > plant.max_batch:  # buffers sized for a chunk
-      plant = resolve(config, max_batch=padded)[1]
+      plant = resolve(requested, max_batch=padded)[1]
     steps = int(round(config.horizon / config.dt))
     t0, ran = time.perf_counter(), 0
     for c in mine:
