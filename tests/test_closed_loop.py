@@ -82,6 +82,30 @@ def test_box_distance_is_the_minkowski_sum_with_the_box():
     np.testing.assert_array_equal((got <= 0)[keep], (hull.find_simplex(points) >= 0)[keep])
 
 
+def test_farther_than_is_the_distance_beyond_the_polygon():
+  """`polygon.farther_than` (the standing trigger's test) against the distance to the
+  polygon computed in numpy: 0 inside (all half-planes), else the nearest of the edges'
+  segments; points off the margin by more than 1e-9 m."""
+  from reference import random_polygon
+
+  rng = np.random.default_rng(12)
+  for trial in range(8):
+    corners = random_polygon(rng, int(rng.integers(3, 9)), (0.0, 0.0), 0.15)
+    points = rng.uniform(-0.3, 0.3, (400, 2))
+    start, edge = corners, np.roll(corners, -1, axis=0) - corners
+    rel = points[:, None] - start[None]
+    inside = np.all(edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0] >= 0, 1)
+    t = np.clip(np.sum(rel * edge[None], -1) / np.sum(edge**2, -1), 0.0, 1.0)
+    nearest = np.min(np.linalg.norm(rel - t[..., None] * edge[None], axis=-1), 1)
+    distance = np.where(inside, 0.0, nearest)
+    margin = rng.uniform(0.0, 0.05)
+    got = np.asarray(jax.vmap(polygon.farther_than, (0, None, None))(
+        jnp.asarray(points), jnp.asarray(corners), margin))
+    keep = np.abs(distance - margin) > 1e-9
+    np.testing.assert_array_equal(got[keep], (distance > margin)[keep])
+    assert (distance > margin).any() and (distance <= margin).any()
+
+
 def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
   env = envs.make("lip", dtype="float64")
   scenario = types.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
