@@ -128,9 +128,10 @@ def c_com_path(env, steps):
   return np.array(path)
 
 
-def options_sweep(horizon, batch, repeats):
-  """Rows (name, physics env-steps/s, compile s, worst CoM distance from C's path m)."""
-  reference = humanoid.HumanoidEnv()
+def options_sweep(reference, horizon, batch, repeats):
+  """Rows (name, physics env-steps/s, compile s, worst CoM distance from C's path m);
+  `reference`: the `HumanoidEnv` on the model's own settings, whose C path they are
+  measured from."""
   steps = int(round(horizon / reference.dt))
   c_path = c_com_path(reference, steps)
   rows = []
@@ -258,8 +259,8 @@ def main():
     print("| settings | iterations | ls_iterations | timestep (ms) | physics steps a control "
           "step | MJX physics env-steps/s | compile (s) | CoM error from C (mm) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for name, it, ls, ts, sub, rate, compile_s, error in options_sweep(args.horizon, batch,
-                                                                       args.repeats):
+    for name, it, ls, ts, sub, rate, compile_s, error in options_sweep(env, args.horizon,
+                                                                       batch, args.repeats):
       print(f"| {name} | {it} | {ls} | {ts * 1e3:g} | {sub} | {rate:.3g} | {compile_s:.0f} | "
             f"{error * 1e3:.2f} |")
   if args.cache_check:

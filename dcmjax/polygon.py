@@ -129,8 +129,7 @@ def box_distance(point, corners, half):
     corners: (N, 2) counter-clockwise convex polygon (repeats allowed), m.
     half: (2,) the box's half-widths, ≥ 0, m.
   """
-  rows = [corners[..., i, :] for i in range(corners.shape[-2])]
-  lo, hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
+  lo, hi = bounds(corners)
   box = jnp.maximum(lo - half - point, point - hi - half)
   beyond = jnp.maximum(box[..., 0], box[..., 1])
   for start, edge, len2 in _each_edge(corners):
@@ -141,6 +140,14 @@ def box_distance(point, corners, half):
            - jnp.abs(nx) * half[..., 0] - jnp.abs(ny) * half[..., 1])
     beyond = jnp.maximum(beyond, jnp.where(len2 > 0, out, -jnp.inf))
   return beyond
+
+
+def bounds(corners):
+  """(lo, hi), each (..., 2) m: the polygon's bounding box. The reduction over the corners
+  is written out, elementwise: XLA:CPU runs reductions over a small trailing axis as
+  separate, slow kernels under vmap."""
+  rows = [corners[..., i, :] for i in range(corners.shape[-2])]
+  return functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
 
 
 def farther_than(point, corners, margin):

@@ -361,8 +361,7 @@ def _search(m: _Reduced, corners, iterations: int, boundary: str):
   """The CoP minimising V over the polygon `corners` (N, 2) and its `_Inner`."""
   search = functools.partial(_line_search, m, iterations=iterations)
   n = corners.shape[0]
-  rows = [corners[i] for i in range(n)]  # reductions over corners written out (XLA:CPU)
-  lo, hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
+  lo, hi = polygon.bounds(corners)
   edges = jnp.roll(corners, -1, axis=0) - corners
   if boundary == "all":
     # Every edge and both interior axes in one loop of N + 2 lines: the
@@ -694,7 +693,7 @@ def _certificate(problem: StepProblem, corners, omega_t, a, b, cop, cmp0, cmpf, 
   first, first_err = distance(ends1)
   second, second_err = distance(ends2)
   force = -slope / sigma
-  p_lo, p_hi = functools.reduce(jnp.minimum, rows), functools.reduce(jnp.maximum, rows)
+  p_lo, p_hi = polygon.bounds(corners)
   extent = p_hi - p_lo
   near = 1e-4 * jnp.sqrt(extent[0]**2 + extent[1]**2) + 64 * u * (
       _max2(jnp.abs(cop)) + _max2(jnp.maximum(jnp.abs(p_lo), jnp.abs(p_hi))))

@@ -82,7 +82,6 @@ def test_the_boundary_is_where_the_outcome_changes():
 
 
 if __name__ == "__main__":
-  import subprocess
   import tempfile
   with tempfile.TemporaryDirectory() as folder:
     result = default_map(folder)
