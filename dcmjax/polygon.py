@@ -152,9 +152,17 @@ def bounds(corners):
 
 def farther_than(point, corners, margin):
   """bool: `point` lies more than `margin` (m, ≥ 0) outside the polygon, i.e.
-  `signed_distance(point, corners) > margin`, without the inside depth or a square root."""
-  offset = point - project(point, corners)
-  return _dot(offset, offset) > margin * margin
+  `signed_distance(point, corners) > margin`: beyond some edge's line, and farther than
+  `margin` from every edge (squared distances: no projection, no square root, no select
+  chain that XLA would copy into each consumer)."""
+  outside, near = False, False
+  for start, edge, len2 in _each_edge(corners):
+    offset = point - start
+    outside = outside | (_cross(edge, offset) < 0.0)
+    t = jnp.clip(_dot(offset, edge) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    gap = offset - t[..., None] * edge
+    near = near | (_dot(gap, gap) <= margin * margin)
+  return outside & ~near
 
 
 def cop_weights(point, corners):
