@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from dcmjax import inputs
+from dcmjax import cpu, inputs
 
 
 def _enable_compilation_cache():
@@ -173,6 +173,7 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
   except SystemExit as e:  # --help, or argparse's one-line error
     return e.code
+  cpu.configure()
   _enable_compilation_cache()
   try:
     args.func(args)

@@ -11,11 +11,15 @@ import os
 import sys
 
 # XLA:CPU's backend optimisation off: compiling is most of the suite's time, and this
-# takes about a fifth off the reduced-order loop's compile without slowing the humanoid's
-# runs measurably. Before jax is imported, so the CPU client reads it.
+# takes about a quarter off it, though the reduced-order loop runs 4x slower. Before jax
+# starts its CPU client, which reads XLA_FLAGS once; so are dcmjax's own settings.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                              " --xla_backend_optimization_level=0").strip()
+
+from dcmjax import cpu  # noqa: E402
+
+cpu.configure()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
