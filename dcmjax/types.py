@@ -85,9 +85,10 @@ def support_polygon(foot, feet, contact):
   With no foot in contact it is the right foot's, so shapes stay static; a
   rollout reports that state as a fall.
   """
-  base = jnp.where(contact[0] | ~contact[1], 0, 1)
+  # The base foot by a select, not feet[index]: a gather under vmap, slow on XLA:CPU.
+  base = jnp.where(contact[0] | ~contact[1], feet[0], feet[1])
   shift = jnp.where(contact[0] & contact[1], feet[1] - feet[0], 0.0)
-  return polygon.sweep(foot + feet[base], shift)
+  return polygon.sweep(foot + base, shift)
 
 
 def apply_limits(cop_cmd, cmp_cmd, support, cmp_offset_max):
