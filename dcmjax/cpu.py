@@ -1,15 +1,16 @@
 """XLA:CPU settings for dcmjax's programs.
 
-XLA:CPU has two code generators for its fused kernels. The newer one (the default in
-jaxlib 0.10) compiles dcmjax's programs more slowly and runs them more slowly than the
-classic one. On a 2-core CPU the test suite took 3 min 37 s with the classic generator
-and about 10 min without, and the reduced-order closed loop ran 1.4× faster (the
-figures, with their commands, are in benchmarks/RESULTS.md). `configure` selects the
-classic generator through XLA_FLAGS.
+XLA:CPU has two code generators for its fused kernels. Under the classic one, dcmjax's
+programs compile faster than under the newer one (jaxlib 0.10's default): the test suite
+in about a third of the time, the humanoid's closed loop a quarter faster. The reduced-
+order closed loop also runs faster under it; the batched step QP and the humanoid's
+controller run slower (benchmarks/RESULTS.md has the figures and their commands).
+`configure` selects the classic generator through XLA_FLAGS, for the `dcmjax` command,
+the tests and the benchmarks.
 
 XLA reads XLA_FLAGS once, when JAX creates its CPU client at the first computation, so
 `configure` must run before that. The `dcmjax` command calls it at start; a script that
-imports dcmjax calls it first thing. It changes nothing on an accelerator.
+imports dcmjax may call it first thing. It changes nothing on an accelerator.
 """
 
 import os

@@ -40,4 +40,6 @@ def test_the_installed_xla_accepts_the_flags():
                        timeout=120)
   assert out.returncode == 0, out.stderr[-2000:]
   assert out.stdout.strip() == "3.0"
-  assert set(cpu.FLAGS) <= set(os.environ.get("XLA_FLAGS", "").split())  # the suite's own
+  # The suite's own settings (tests/conftest.py), or the flag as the caller set it.
+  names = {f.split("=")[0] for f in os.environ.get("XLA_FLAGS", "").split()}
+  assert {f.split("=")[0] for f in cpu.FLAGS} <= names
