@@ -1,12 +1,12 @@
 """XLA:CPU settings for dcmjax's programs.
 
 XLA:CPU has two code generators for its fused kernels. Under the classic one, dcmjax's
-programs compile faster than under the newer one (jaxlib 0.10's default): the test suite
-in about a third of the time, the humanoid's closed loop a quarter faster. The reduced-
-order closed loop also runs faster under it; the batched step QP and the humanoid's
-controller run slower (benchmarks/RESULTS.md has the figures and their commands).
-`configure` selects the classic generator through XLA_FLAGS, for the `dcmjax` command,
-the tests and the benchmarks.
+programs compile faster than under the newer one (jaxlib 0.10's default): on a 2-core CPU
+the test suite in 60% of the time, the humanoid's closed loop in 80%. The reduced-order
+closed loop also runs 1.7x faster under it; the batched float32 step QP runs 1.4x slower
+(benchmarks/RESULTS.md has the figures and their commands). `configure` selects the
+classic generator through XLA_FLAGS, for the `dcmjax` command, the tests and the
+benchmarks.
 
 XLA reads XLA_FLAGS once, when JAX creates its CPU client at the first computation, so
 `configure` must run before that. The `dcmjax` command calls it at start; a script that
