@@ -87,11 +87,16 @@ def project(point, corners, metric=None):
   return jnp.where(inside, point, nearest)
 
 
+def _length(len2):
+  """|edge| from |edge|², 1 for a zero-length edge. The square root takes the 1, not the
+  0, so that its derivative (infinite at 0) cannot turn a zero cotangent into NaN."""
+  return jnp.sqrt(jnp.where(len2 > 0, len2, 1.0))
+
+
 def _line_distances(point, corners):
   """(real, distance) per edge: the signed distance from its line, > 0 on the inner side."""
   for start, edge, len2 in _each_edge(corners):
-    length = jnp.sqrt(len2)
-    yield len2 > 0, _cross(edge, point - start) / jnp.where(len2 > 0, length, 1.0)
+    yield len2 > 0, _cross(edge, point - start) / _length(len2)
 
 
 def signed_distance(point, corners):
@@ -100,7 +105,8 @@ def signed_distance(point, corners):
   for real, line in _line_distances(point, corners):
     depth = jnp.minimum(depth, jnp.where(real, line, jnp.inf))
   offset = point - project(point, corners)
-  return jnp.where(depth >= 0.0, -depth, jnp.sqrt(_dot(offset, offset)))
+  outside = depth < 0.0
+  return jnp.where(outside, jnp.sqrt(jnp.where(outside, _dot(offset, offset), 1.0)), -depth)
 
 
 def edge_distance(point, corners):
@@ -133,7 +139,7 @@ def box_distance(point, corners, half):
   box = jnp.maximum(lo - half - point, point - hi - half)
   beyond = jnp.maximum(box[..., 0], box[..., 1])
   for start, edge, len2 in _each_edge(corners):
-    inv = 1.0 / jnp.where(len2 > 0, jnp.sqrt(len2), 1.0)
+    inv = 1.0 / _length(len2)
     nx, ny = edge[..., 1] * inv, -edge[..., 0] * inv     # the outward unit normal
     offset = point - start
     out = (nx * offset[..., 0] + ny * offset[..., 1]

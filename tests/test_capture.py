@@ -227,7 +227,7 @@ def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
   assert message in capsys.readouterr().err
 
 
-@pytest.mark.slow  # a humanoid capture program of its own: about 3 min on 2 cores
+@pytest.mark.slow  # a humanoid capture program of its own: about 50 s on 2 cores
 def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_path):
   """`--model humanoid`: the same .npz contract and PNG, its plant keys from the model
   (its CMP box the plant's); 140 N forward is recovered by a step (as in the

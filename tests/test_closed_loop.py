@@ -106,6 +106,33 @@ def test_farther_than_is_the_distance_beyond_the_polygon():
     assert (distance > margin).any() and (distance <= margin).any()
 
 
+def test_polygon_distances_have_finite_gradients_at_repeated_corners():
+  """A support polygon has zero-length edges (`polygon.sweep` doubles corners): reverse mode
+  through the distances must stay finite there and agree with central differences in the
+  feet's positions (float64)."""
+  foot = jnp.asarray(polygon.rectangle((0.0, 0.0), 0.2, 0.1))
+  half = jnp.array([0.05, 0.05])
+  point = jnp.array([0.31, -0.02])
+  for contact in ([True, False], [True, True]):
+    contact = jnp.asarray(contact)
+
+    def distances(feet):
+      support = types.support_polygon(foot, feet, contact)
+      return jnp.stack([polygon.box_distance(point, support, half),
+                        polygon.edge_distance(point, support),
+                        polygon.signed_distance(point, support)])
+
+    feet = jnp.array([[0.0, -0.1], [0.05, 0.1]])
+    jac = np.asarray(jax.jacrev(distances)(feet))
+    assert np.all(np.isfinite(jac))
+    h = 1e-6
+    for i in range(2):
+      for k in range(2):
+        step = jnp.zeros((2, 2)).at[i, k].set(h)
+        fd = (np.asarray(distances(feet + step)) - np.asarray(distances(feet - step))) / (2 * h)
+        np.testing.assert_allclose(jac[:, i, k], fd, atol=1e-7)
+
+
 def test_env_step_is_the_exact_lip_step_and_lands_the_foot():
   env = envs.make("lip", dtype="float64")
   scenario = types.quiet_stance(push.push(80.0, 0.3, 0.0, 1.0), dtype=jnp.float64)
