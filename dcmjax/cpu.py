@@ -32,15 +32,20 @@ def jaxlib_release():
     return None
 
 
-def configure(environ=None) -> tuple:
-  """Adds `FLAGS` to XLA_FLAGS in `environ` (default `os.environ`), each unless XLA_FLAGS
-  already sets that flag, and only for a jaxlib in `KNOWN_JAXLIB`. Returns the flags
-  added."""
+def add_flags(flags, environ=None) -> tuple:
+  """Adds each of `flags` to XLA_FLAGS in `environ` (default `os.environ`) unless XLA_FLAGS
+  already sets that flag. Returns the flags added."""
   environ = os.environ if environ is None else environ
-  if jaxlib_release() not in KNOWN_JAXLIB:
-    return ()
   current = environ.get("XLA_FLAGS", "")
-  added = tuple(f for f in FLAGS if f.split("=")[0] not in current)
+  added = tuple(f for f in flags if f.split("=")[0] not in current)
   if added:
     environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
   return added
+
+
+def configure(environ=None) -> tuple:
+  """`add_flags(FLAGS, environ)`, only for a jaxlib in `KNOWN_JAXLIB`. Returns the flags
+  added."""
+  if jaxlib_release() not in KNOWN_JAXLIB:
+    return ()
+  return add_flags(FLAGS, environ)

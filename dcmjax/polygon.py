@@ -163,10 +163,8 @@ def farther_than(point, corners, margin):
   chain that XLA would copy into each consumer)."""
   outside, near = False, False
   for start, edge, len2 in _each_edge(corners):
-    offset = point - start
-    outside = outside | (_cross(edge, offset) < 0.0)
-    t = jnp.clip(_dot(offset, edge) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-    gap = offset - t[..., None] * edge
+    outside = outside | (_cross(edge, point - start) < 0.0)
+    gap = point - _foot(point, start, edge, len2)
     near = near | (_dot(gap, gap) <= margin * margin)
   return outside & ~near
 

@@ -11,14 +11,11 @@ import os
 import sys
 
 # XLA:CPU's backend optimisation off: compiling is most of the suite's time, and this
-# takes about a quarter off it, though the reduced-order loop runs 4x slower. Before jax
-# starts its CPU client, which reads XLA_FLAGS once; so are dcmjax's own settings.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                             " --xla_backend_optimization_level=0").strip()
-
+# takes about a quarter off it, though the reduced-order loop runs 4x slower; and
+# dcmjax's own settings. Before jax starts its CPU client, which reads XLA_FLAGS once.
 from dcmjax import cpu  # noqa: E402
 
+cpu.add_flags(["--xla_backend_optimization_level=0"])
 cpu.configure()
 
 import jax  # noqa: E402
