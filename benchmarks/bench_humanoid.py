@@ -14,7 +14,8 @@ and beside them, in the same run, MuJoCo C stepping the same model
 (`mujoco.rollout`, open loop, the stand pose's gravity torques held) on every
 core and on one thread.
 One env-step is one robot advanced one control step (2 physics steps of
-4 ms). Controller overhead = full stack time / physics time − 1.
+4 ms). Controller overhead = full stack time / physics time − 1, each the fastest of
+`--repeats` calls, the two taken in turn (`paired`).
 
 `--impls jax warp` times both MJX implementations (MJX-Warp needs
 `warp-lang`: `pip install "mujoco-mjx[warp]"`), on the same model and batches.
@@ -56,17 +57,22 @@ from envs import humanoid, push  # noqa: E402
 from envs.humanoid import model as humanoid_model  # noqa: E402
 
 
-def timed(fn, *args, repeats=3):
-  """(first call s, median of `repeats` later calls s)."""
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn(*args))
-  first = time.perf_counter() - t0
-  times = []
-  for _ in range(repeats):
+def paired(calls, repeats):
+  """[(first call s, fastest of `repeats` later calls s)] for each (fn, args) of `calls`,
+  the later calls taken in turn (fn 0, fn 1, ..., fn 0, ...): a burst of noise on a shared
+  machine then slows every one alike, and the fastest is the least disturbed."""
+  firsts = []
+  for fn, args in calls:
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - t0)
-  return first, statistics.median(times)
+    firsts.append(time.perf_counter() - t0)
+  best = [float("inf")] * len(calls)
+  for _ in range(repeats):
+    for i, (fn, args) in enumerate(calls):
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(*args))
+      best[i] = min(best[i], time.perf_counter() - t0)
+  return list(zip(firsts, best))
 
 
 def scenarios(batch):
@@ -141,7 +147,7 @@ def options_sweep(reference, horizon, batch, repeats):
     model.opt.timestep = timestep
     env = humanoid.HumanoidEnv(model, substeps=substeps)
     fn, arg = physics(env, steps, batch)
-    first, wall = timed(fn, arg, repeats=repeats)
+    (first, wall), = paired([(fn, (arg,))], repeats)
 
     @jax.jit
     def path(scen):
@@ -232,10 +238,10 @@ def main():
       plant = (reference if impl == "jax" else
                envs.make("humanoid", impl=impl, max_batch=batch))
       with plant.scope():
-        fn, arg = physics(plant.env, steps, batch)
-        first_p, wall_p = timed(fn, arg, repeats=args.repeats)
-        fn, arg = full_stack(plant, args.horizon, batch)
-        first_f, wall_f = timed(fn, arg, repeats=args.repeats)
+        fn_p, arg_p = physics(plant.env, steps, batch)
+        fn_f, arg_f = full_stack(plant, args.horizon, batch)
+        (first_p, wall_p), (first_f, wall_f) = paired(
+            [(fn_p, (arg_p,)), (fn_f, (arg_f,))], args.repeats)
       rows.append((impl, batch, first_p - wall_p, batch * steps / wall_p, first_f - wall_f,
                    batch * steps / wall_f, wall_f / wall_p - 1.0, 1.0 / c_all, 1.0 / c_one))
       print(f"done: {impl} batch {batch}", file=sys.stderr, flush=True)
