@@ -12,8 +12,9 @@ Sweep spaces:
 
 The .npz schema (a contract):
   direction (n_dir,) rad, world frame;
-  magnitude (N) [push] or offset (m) [dcm], then duration (s) and onset (s)
-    when swept (more than one value);
+  magnitude [push], in the config's push_unit (N, N*s or m/s: a force, its impulse,
+    or the CoM's Δv, `envs.push.to_force`), or offset (m) [dcm], then duration (s)
+    and onset (s) when swept (more than one value);
   recovered: bool, one axis per swept variable in that order;
   reason (int, index into reason_names), fall_time, time_to_rest,
     peak_dcm_error, steps, step_foot (…, S), step_pos (…, S, 2), step_lift
@@ -22,7 +23,7 @@ The .npz schema (a contract):
     times a step may take, each with its step box cut to the swing foot's reach,
     `swing_speed`; the 0-step bound is analytic_zero_step);
     push space: analytic_zero_step_magnitude, the largest push held without a
-    step (N);
+    step (in push_unit, at the first duration);
   config: JSON, everything needed to rerun (`CaptureConfig`).
 
 Chunks: the flattened grid is cut into chunks of one size (fixed at the first
@@ -96,7 +97,9 @@ class CaptureConfig(config_lib.ControllerConfig):
   horizon: float = 5.0                          # s
   # The grid.
   directions: int = 72                          # over [−π, π)
-  magnitude: tuple = (0.0, 400.0, 41)           # N: min, max, count [push]
+  magnitude: tuple = (0.0, 400.0, 41)           # min, max, count, in push_unit [push]
+  push_unit: str = "N"                          # "N" (force), "N*s" (impulse) or "m/s"
+                                                #   (the CoM's Δv) [push]
   duration: tuple = (0.25,)                     # s [push]
   onset: tuple = (0.1,)                         # s [push]
   offset: tuple = (0.0, 0.4, 41)                # m: min, max, count [dcm]
@@ -205,6 +208,9 @@ def check(config: CaptureConfig, plant):
     raise ValueError(f"directions: expected a count ≥ 1, got {config.directions!r}")
   if not isinstance(config.chunk, int) or config.chunk < 0:
     raise ValueError(f"chunk: expected an integer ≥ 0, got {config.chunk!r}")
+  if config.push_unit not in push_lib.UNITS:
+    raise ValueError(f"push_unit: expected one of {', '.join(push_lib.UNITS)}, got "
+                     f"{config.push_unit!r}")
   magnitudes = _linspace("magnitude", config.magnitude)
   if np.any(magnitudes < 0):
     raise ValueError("magnitude: must be ≥ 0 (direction gives the sign)")
@@ -249,10 +255,12 @@ def _scenarios(config: CaptureConfig, flat: dict) -> Scenario:
   u = np.stack([np.cos(flat["direction"]), np.sin(flat["direction"])], -1)
   zeros = np.zeros((n, 1))
   if config.space == "push":
+    duration = flat.get("duration", np.full(n, config.duration[0]))
+    force = push_lib.to_force(flat["magnitude"], config.push_unit, duration, config.mass)
     pushes = push_lib.PushSchedule(
-        magnitude=flat["magnitude"][:, None], direction=flat["direction"][:, None],
+        magnitude=force[:, None], direction=flat["direction"][:, None],
         onset=flat.get("onset", np.full(n, config.onset[0]))[:, None],
-        duration=flat.get("duration", np.full(n, config.duration[0]))[:, None])
+        duration=duration[:, None])
     com, vel = feet.mean(1), np.zeros((n, 2))
     contact, step_now = np.ones((n, 2), bool), np.zeros(n, bool)
   else:
@@ -466,7 +474,8 @@ def analytic(config: CaptureConfig, directions):
   reach = capturability.ray_exit(feet.mean(0), directions, hull)
   tau = float(np.asarray(config.duration, float)[0])
   scale = config.mass * config.omega**2 / (1.0 - math.exp(-config.omega * tau))
-  return {"analytic_zero_step_magnitude": scale * reach}
+  per_unit = push_lib.to_force(1.0, config.push_unit, tau, config.mass)  # N per unit
+  return {"analytic_zero_step_magnitude": scale * reach / per_unit}
 
 
 def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
@@ -569,6 +578,10 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   return result
 
 
+PUSH_LABELS = {"N": "push force (N)", "N*s": "push impulse (N·s)",
+               "m/s": "push Δv of the CoM (m/s)"}
+
+
 def _draw(fig, ax, result: dict, config: CaptureConfig, title: str):
   """One polar map on `ax`: angle = direction, radius = magnitude or offset; green = recovered."""
   radial = "magnitude" if config.space == "push" else "offset"
@@ -603,7 +616,7 @@ def _draw(fig, ax, result: dict, config: CaptureConfig, title: str):
     ax.plot(closed(directions), closed(np.minimum(result["analytic_zero_step_magnitude"],
                                              radius[-1] * 1.05)), "k--", lw=1,
             label="analytic bound without a step")
-    unit = "push magnitude (N)"
+    unit = PUSH_LABELS[config.push_unit]
   ax.set_ylim(0, edges_r[-1])
   ax.set_title(f"{title}\nradius: {unit}", fontsize=10)
   ax.legend(loc="lower left", bbox_to_anchor=(-0.1, -0.12), fontsize=8)

@@ -32,13 +32,14 @@ def _plan_step(args):
 def _capture(args):
   from dcmjax import capture
   overrides = {"model": args.model, "space": args.space, "directions": args.directions,
-               "magnitude": args.magnitude, "offset": args.offset, "duration": args.duration,
+               "magnitude": args.magnitude, "push_unit": args.push_unit, "offset": args.offset,
+               "duration": args.duration,
                "onset": args.onset, "horizon": args.horizon, "dt": args.dt,
                "max_steps": args.max_steps, "chunk": args.chunk, "backend": args.backend}
   config = inputs.load_config(capture.CaptureConfig, args.config, overrides)
-  other = {"push": ("--offset",), "dcm": ("--magnitude", "--duration", "--onset")}
+  other = {"push": ("--offset",), "dcm": ("--magnitude", "--push-unit", "--duration", "--onset")}
   for flag in other.get(config.space, ()):
-    if getattr(args, flag[2:]) is not None:
+    if getattr(args, flag[2:].replace("-", "_")) is not None:
       raise ValueError(f"{flag}: not swept in {config.space} space (--space "
                        f"{'dcm' if config.space == 'push' else 'push'} sweeps it)")
   out = capture.check_out(args.out)
@@ -114,7 +115,10 @@ def build_parser():
   p.add_argument("--space", choices=("push", "dcm"), help="sweep space (default push)")
   p.add_argument("--directions", type=int, help="number of directions over 360 deg (default 72)")
   p.add_argument("--magnitude", type=number, nargs=3, metavar=("MIN", "MAX", "N"),
-                 help="push magnitudes, N (default 0 400 41)")
+                 help="push magnitudes, in --push-unit (default 0 400 41 N)")
+  p.add_argument("--push-unit", choices=("N", "N*s", "m/s"),
+                 help="the magnitudes' unit: N (force, the default), N*s (the push's "
+                 "impulse) or m/s (the CoM's velocity change, impulse / mass)")
   p.add_argument("--offset", type=number, nargs=3, metavar=("MIN", "MAX", "N"),
                  help="initial DCM offsets, m (dcm space; default 0 0.4 41)")
   p.add_argument("--duration", type=number, nargs="+", help="push durations, s (default 0.25)")
@@ -145,9 +149,10 @@ def build_parser():
   p.add_argument("--out", default="compare.png", help="output PNG (default ./compare.png)")
   p.set_defaults(func=_compare)
 
-  from dcmjax import experiment, simulate, tune
+  from dcmjax import experiment, protocol, simulate, tune
   simulate.add_parser(sub)
   tune.add_parser(sub)
+  protocol.add_parser(sub)
 
   p = sub.add_parser("experiment", help="the paper's experiments on the MJX humanoid",
                      description="Runs one of the paper's experiments on the MJX humanoid and "

@@ -4,6 +4,10 @@ A schedule holds P pushes, each a horizontal force of constant magnitude (N)
 and direction (rad, world frame, 0 = +x) applied on [onset, onset + duration)
 (s). Pushes add up where they overlap. Zero-magnitude pushes pad a batch of
 schedules to one P. Both plants read the same schedule.
+
+A push may also be stated in the units the field reports (`to_force`): its impulse
+J = F·duration (N·s), or the change of the CoM's velocity it makes, Δv = J/m (m/s, for
+a robot of mass m: the push's share of the momentum change, whatever the feet do).
 """
 
 from typing import NamedTuple
@@ -49,6 +53,22 @@ def make_schedule(magnitude, direction, onset, duration) -> PushSchedule:
   if np.any(arrays["onset"] < 0):
     raise ValueError("push onset: must be ≥ 0")
   return PushSchedule(**{k: jnp.asarray(v) for k, v in arrays.items()})
+
+
+UNITS = ("N", "N*s", "m/s")  # a push's magnitude as a force, an impulse, or a Δv of the CoM
+
+
+def to_force(magnitude, unit, duration, mass):
+  """The force (N) of a push of `magnitude` in `unit` (`UNITS`) lasting `duration` (s) on a
+  robot of `mass` (kg): a force as is; an impulse J (N·s) as J/duration; a velocity change
+  Δv (m/s) as m·Δv/duration. numpy or jax arrays; ValueError for another unit."""
+  if unit == "N":
+    return magnitude
+  if unit == "N*s":
+    return magnitude / duration
+  if unit == "m/s":
+    return mass * magnitude / duration
+  raise ValueError(f"push_unit: expected one of {', '.join(UNITS)}, got {unit!r}")
 
 
 def force(schedule: PushSchedule, t):
