@@ -53,8 +53,6 @@ SOURCES = ("dcmjax/rollout.py", "dcmjax/loop.py", "dcmjax/controller.py", "dcmja
            "dcmjax/step.py", "dcmjax/tracking.py", "dcmjax/trajectory.py", "dcmjax/polygon.py",
            "dcmjax/dcm.py", "envs/base.py", "envs/lip.py", "envs/push.py")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(dcmjax.__file__)))
-REFERENCE_BARE = 2e8    # the bare loop on the 2-core VM, scenario-steps/s
-TARGET_FULL = 5e7       # the full stack's target, scenario-steps/s
 
 
 def log(*args):
@@ -363,9 +361,7 @@ def main():
   best_b = max(results.values(), key=lambda r: r["b_rate"])
   print(f"- Best full stack {best['rate']:.3g} scenario-steps/s (batch {best['batch']:,}, "
         f"{best['horizon']:g} s), best bare loop {best_b['b_rate']:.3g} (batch "
-        f"{best_b['batch']:,}, {best_b['horizon']:g} s). Reference: bare ≈ "
-        f"{REFERENCE_BARE:.0e}/s on the 2-core VM, full-stack target ≥ {TARGET_FULL:.0e}/s "
-        f"(full / bare ≥ 0.25).")
+        f"{best_b['batch']:,}, {best_b['horizon']:g} s).")
   print(f"- Full: `rollout.rollout(plant, params, scenarios, horizon)` with "
         f"`envs.make(\"lip\", dt={dt:g})`, `controller.default_params()` "
         f"({dtype.name}) and rollout's defaults (max_steps 2, group `default_group`, keys "
@@ -404,7 +400,6 @@ def plot(args, results, batches, horizons):
   ax1.loglog(x, [r["rate"] for r in rows], "o-", label="full stack (rollout)")
   ax1.loglog(x, [r["b_rate"] for r in rows], "s--", label="bare loop (PI + point mass)")
   ax1.loglog(x, [r["bm_rate"] for r in rows], "^:", label="bare loop, batch-major")
-  ax1.axhline(TARGET_FULL, color="grey", lw=0.8, ls=":", label=f"target {TARGET_FULL:.0e}/s")
   ax1.set_xlabel("batch (scenarios)")
   ax1.set_ylabel("scenario-steps / s")
   ax1.set_title(f"throughput vs batch, horizon {args.horizon:g} s")

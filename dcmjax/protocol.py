@@ -26,6 +26,7 @@ import dataclasses
 import json
 import math
 import os
+from typing import NamedTuple
 
 import numpy as np
 
@@ -45,7 +46,7 @@ class ProtocolConfig(ControllerConfig):
   seed: int = 0               # of the swing phases
   push_share: float = 0.8     # push duration / swing time
   pushes: dict = dataclasses.field(default_factory=lambda: {k: v[1] for k, v in PUSHES.items()})
-  # m/s, Δv per direction (a subset of PUSHES' names)
+  # m/s, the Δv of each direction of PUSHES
   horizon: float = 5.0        # s
 
 
@@ -127,11 +128,22 @@ def wilson(successes: int, trials: int, z: float = 1.96):
   return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def run(config: ProtocolConfig, out_dir: str | None = None) -> dict:
-  """Runs the protocol; returns (and writes to `out_dir`/summary.json) the summary."""
+class Trials(NamedTuple):
+  """The protocol's rollouts: `scenarios` (a batch, direction-major, `trials` a direction)
+  on `plant` under `params`."""
+  plant: object
+  params: object
+  scenarios: object
+  names: list           # the directions, in the batch's order
+  forces: np.ndarray    # (directions,) N
+  swing: float          # s, the step's swing time T
+  duration: float       # s, each push's
+
+
+def trials(config: ProtocolConfig) -> Trials:
+  """The checked config's plant, controller and scenarios; ValueError names a bad key."""
   import envs
   from dcmjax import config as config_lib
-  from dcmjax import loop, rollout
   from envs import push as push_lib
 
   _check(config)
@@ -143,31 +155,38 @@ def run(config: ProtocolConfig, out_dir: str | None = None) -> dict:
   mass = float(plant.robot.mass)
   rng = np.random.default_rng(config.seed)
   names = list(config.pushes)
-  rows, onsets = [], []
-  for name in names:
-    force = float(push_lib.to_force(config.pushes[name], "m/s", duration, mass))
-    rows += [(force, PUSHES[name][0])] * config.trials
-    onsets.append(rng.uniform(0.0, (1.0 - config.push_share) * swing, config.trials))
-  scenarios = _scenarios(np.array(rows), np.concatenate(onsets), duration)
-  with plant.scope():
-    outcome, _ = rollout.rollout(plant, params, scenarios, float(config.horizon),
+  forces = np.array([float(push_lib.to_force(config.pushes[name], "m/s", duration, mass))
+                     for name in names])
+  rows = np.repeat(np.stack([forces, [PUSHES[name][0] for name in names]], -1),
+                   config.trials, axis=0)
+  onsets = rng.uniform(0.0, (1.0 - config.push_share) * swing, rows.shape[0])
+  return Trials(plant, params, _scenarios(rows, onsets, duration), names, forces, swing,
+                duration)
+
+
+def run(config: ProtocolConfig, out_dir: str | None = None) -> dict:
+  """Runs the protocol; returns (and writes to `out_dir`/summary.json) the summary."""
+  from dcmjax import loop, rollout
+
+  t = trials(config)
+  with t.plant.scope():
+    outcome, _ = rollout.rollout(t.plant, t.params, t.scenarios, float(config.horizon),
                                  max_steps=config.max_steps, replan=config.replan)
-  recovered = np.asarray(outcome.recovered).reshape(len(names), config.trials)
-  reasons = np.asarray(outcome.reason).reshape(len(names), config.trials)
+  recovered = np.asarray(outcome.recovered).reshape(len(t.names), config.trials)
+  reasons = np.asarray(outcome.reason).reshape(len(t.names), config.trials)
   directions = {}
-  for k, name in enumerate(names):
+  for k, name in enumerate(t.names):
     wins = int(recovered[k].sum())
-    lo, hi = wilson(wins, config.trials)
     failed = reasons[k][~recovered[k]]
     directions[name] = {
-        "delta_v": float(config.pushes[name]),
-        "force": float(rows[k * config.trials][0]),
+        "delta_v": float(config.pushes[name]), "force": float(t.forces[k]),
         "direction_deg": math.degrees(PUSHES[name][0]),
         "trials": config.trials, "recovered": wins, "success_rate": wins / config.trials,
-        "wilson_95": [lo, hi],
+        "wilson_95": list(wilson(wins, config.trials)),
         "failures": {loop.REASONS[r]: int(np.sum(failed == r)) for r in np.unique(failed)}}
-  summary = {"model": config.model, "swing_time": swing, "push_duration": duration,
-             "mass": mass, "directions": directions, "config": dataclasses.asdict(config)}
+  summary = {"model": config.model, "swing_time": t.swing, "push_duration": t.duration,
+             "mass": float(t.plant.robot.mass), "directions": directions,
+             "config": dataclasses.asdict(config)}
   if out_dir is not None:
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "summary.json"), "w") as f:

@@ -173,6 +173,25 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
   assert not os.path.exists(tmp_path / "part.npz.chunks")  # the map written, its chunks go
 
 
+def test_push_units_sweep_the_same_forces(tmp_path):
+  """A map in N·s or in m/s (the CoM's Δv) is the map in N at force = impulse/duration =
+  mass·Δv/duration, cell for cell, with its bound without a step converted alike."""
+  tau, mass = 0.25, 59.0
+  grid = dict(directions=4, horizon=1.0, chunk=4, duration=(tau,))
+  run = lambda name, **kw: capture.run(capture.CaptureConfig(**grid, **kw),
+                                       str(tmp_path / name), progress=False)
+  newton = run("n.npz", magnitude=(100.0, 300.0, 3))
+  assert 0 < newton["recovered"].mean() < 1
+  for unit, per_unit in (("N*s", 1 / tau), ("m/s", mass / tau)):
+    result = run(f"{unit[-1]}.npz", magnitude=(100.0 / per_unit, 300.0 / per_unit, 3),
+                 push_unit=unit)
+    np.testing.assert_array_equal(result["recovered"], newton["recovered"], err_msg=unit)
+    np.testing.assert_allclose(result["magnitude"] * per_unit, newton["magnitude"], rtol=1e-12)
+    np.testing.assert_allclose(result["analytic_zero_step_magnitude"] * per_unit,
+                               newton["analytic_zero_step_magnitude"], rtol=1e-12)
+    assert json.loads(str(result["config"]))["push_unit"] == unit
+
+
 @pytest.mark.parametrize("args, message", [
     (["--model", "thor"], "model"),
     (["--magnitude", "-10", "100", "5"], "magnitude"),
@@ -182,6 +201,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_result(tmp_path, monkeypatch):
     (["--config", "/nonexistent.json"], "cannot read"),
     (["--gains", "/nonexistent/gains.json"], "gains file /nonexistent/gains.json: cannot read"),
     (["--backend", "warp"], "backend: the lip plant takes none"),
+    (["--space", "dcm", "--push-unit", "m/s"], "--push-unit: not swept in dcm space"),
 ])
 def test_capture_cli_rejects_bad_input(args, message, tmp_path, capsys):
   assert cli.main(["capture", "--out", str(tmp_path / "m.npz"), *args]) == 2
@@ -214,6 +234,7 @@ def test_gains_file_sets_the_config_keys(tmp_path):
     ({"gains": {"k_xi": [2.0, 2.0, 7.5]}}, "gains"),
     ({"Q": [-1.0, 0.0]}, "Q"),
     ({"bogus": 1}, "unknown config key"),
+    ({"push_unit": "kg"}, "push_unit: expected one of N, N*s, m/s, got 'kg'"),
     ({"swing_min": 0.6}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing": 0.4, "swing_min": 0.45}, "swing_min: must be > 0 and ≤ swing"),
     ({"swing_min": 0.0}, "swing_min"),

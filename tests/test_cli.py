@@ -75,7 +75,7 @@ def test_help_for_every_subcommand():
 @pytest.fixture
 def no_work(monkeypatch):
   """Each subcommand's work fails the test if it starts."""
-  from dcmjax import capture, config, experiment, plan_step, simulate
+  from dcmjax import capture, config, experiment, plan_step, protocol, simulate
   from dcmjax.tune import cli as tune_cli
 
   def started(*args, **kwargs):
@@ -83,6 +83,7 @@ def no_work(monkeypatch):
 
   for module, name in ((capture, "run"), (capture, "compare"), (config, "with_gains"),
                        (simulate, "run"), (plan_step, "run"), (experiment, "run"),
+                       (protocol, "run"),
                        (tune_cli, "run"), (tune_cli, "check_gains_file")):
     monkeypatch.setattr(module, name, started)
 
@@ -159,6 +160,7 @@ def paths(tmp_path):
     (["tune", "--check", "{missing}/gains.json", "--out", "{file}/check"],
      "--out {file}/check: a file is in the way at {file}"),
     (["experiment", "step-forward", "--out", "{file}"], "--out {file}: a file is in the way"),
+    (["protocol", "--out", "{file}"], "--out {file}: a file is in the way"),
     (["experiment", "step-diagonal", "--video", "{missing}/v.gif", "--out", "{missing}"],
      "--video {missing}/v.gif: folder {missing} does not exist"),
 ])
@@ -172,7 +174,8 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(argv, messa
 
 def test_a_read_only_output_folder_in_every_subcommand(read_only, capsys, no_work):
   for argv, out in ((["plan-step"], "plan"), (["capture"], "m.npz"), (["compare", "a.npz"], "c.png"),
-                    (["simulate"], "sim"), (["tune"], "tune"), (["experiment", "dob"], "exp")):
+                    (["simulate"], "sim"), (["tune"], "tune"), (["experiment", "dob"], "exp"),
+                    (["protocol"], "proto")):
     path = read_only / out
     _fails([*argv, "--out", str(path)], f"--out {path}: folder {read_only} is read-only", capsys)
 
