@@ -25,6 +25,21 @@ C1 shrinks as T grows, so it is also the region for landing at any time ≥ T.
 For a point foot, B = 0 and a disk of radius ℓ as step set, C1 is the disk of
 radius ℓ e^{−ωT} (Koolen's d1).
 
+N steps (`n_step_regions`). The feet alternate: after the first step the swing foot
+stands, at f, and the old stance foot may swing at once (no double support, the best
+case), with the step set mirrored in y, Δ' (the left foot as stance). With C_N the
+region of the right foot as stance and C'_N the left's (the same with Δ'), each
+relative to its stance foot,
+
+    C_N = C1 ∪ ((a − 1) S1 ⊕ Δ ⊕ C'_{N−1}) / a,   C_0 = S1,
+
+the first term standing after the first step, the second stepping again: ξ(T) must lie
+in f + C'_{N−1} for some f − stance in Δ. Stepping the same foot again adds nothing (C_N
+holds ((a − 1) S1 ⊕ C_{N−1})/a). So C_N is a union of at most N convex polygons,
+C_0 ⊆ C_1 ⊆ … . For a disk foot of radius r, B = 0 and a disk step set of radius ℓ about
+the stance point it is the disk of radius d_N = (d_{N−1} − r + ℓ) e^{−ωT} + r, d_0 = r:
+Koolen's N-step capturability margin.
+
 Pure numpy, float64. Polygons are (N, 2) counter-clockwise corners, world
 frame, m; times s, ω 1/s, angles rad (world frame, 0 = +x).
 """
@@ -181,15 +196,97 @@ def _check(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_tim
   return values
 
 
+def _box(lo, hi):
+  (lx, ly), (hx, hy) = lo, hi
+  return np.array([[lx, ly], [hx, ly], [hx, hy], [lx, hy]])
+
+
 def _relative_regions(corners, stance, cmp_offset_max, step_min, step_max, omega,
                       swing_time):
   """(S1, C1) relative to `stance`, for checked inputs."""
-  bx, by = cmp_offset_max
-  box = np.array([[-bx, -by], [bx, -by], [bx, by], [-bx, by]])
-  (lx, ly), (hx, hy) = step_min, step_max
-  reach = convex_hull(np.array([[0.0, 0.0], [lx, ly], [hx, ly], [hx, hy], [lx, hy]]))
-  s1 = minkowski_sum(corners - stance, box)
+  b = np.asarray(cmp_offset_max)
+  reach = convex_hull(np.concatenate([np.zeros((1, 2)), _box(step_min, step_max)]))
+  s1 = minkowski_sum(corners - stance, _box(-b, b))
   return s1, minkowski_sum(s1, math.exp(-omega * swing_time) * reach)
+
+
+def _covered(piece, pieces):
+  """Whether convex `piece` lies in one of `pieces` (to a relative 1e-12)."""
+  scale = 1.0 + float(np.max(np.abs(piece)))
+  for other in pieces:
+    if len(other) < 3:
+      continue
+    edge = np.roll(other, -1, axis=0) - other
+    rel = piece[:, None, :] - other[None]
+    cross = edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0]
+    if np.all(cross >= -1e-12 * scale * np.linalg.norm(edge, axis=1)[None]):
+      return True
+  return False
+
+
+def _union(pieces):
+  """The pieces less those inside another."""
+  kept = []
+  for piece in pieces:
+    if not _covered(piece, kept):
+      kept = [q for q in kept if not _covered(q, [piece])] + [piece]
+  return kept
+
+
+def _n_step_relative(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_times,
+                     steps):
+  """[C_0, …, C_steps] of the right foot as stance (the module docstring), each step taking
+  any of `swing_times`, relative to `stance`: lists of convex polygons, none inside
+  another of its list."""
+  mirrored = (np.array([step_min[0], -step_max[1]]), np.array([step_max[0], -step_min[1]]))
+  s1 = _relative_regions(corners, stance, cmp_offset_max, step_min, step_max, omega,
+                         swing_times[0])[0]
+  feet, regions = {}, {}
+  for side, (lo, hi) in (("right", (step_min, step_max)), ("left", mirrored)):
+    c1 = [_relative_regions(corners, stance, cmp_offset_max, lo, hi, omega, t)[1]
+          for t in swing_times]
+    feet[side] = (c1, _box(lo, hi))
+    regions[side] = [[s1], _union(c1)]
+  for n in range(2, steps + 1):
+    for side, other in (("right", "left"), ("left", "right")):
+      c1, box = feet[side]
+      pieces = list(c1)
+      for t in swing_times:
+        a = math.exp(omega * t)
+        pieces += [minkowski_sum(minkowski_sum(box, piece), (a - 1.0) * s1) / a
+                   for piece in regions[other][n - 1]]
+      regions[side].append(_union(pieces))
+  return regions["right"]
+
+
+def _ray_reach(origin, u, pieces):
+  """How far along the unit ray origin + t u, t ≥ 0, the union of convex `pieces` holds
+  it without a gap from t = 0 (0 where no piece holds the origin)."""
+  spans = []
+  for piece in pieces:
+    edge = np.roll(piece, -1, axis=0) - piece
+    normal = np.stack([edge[:, 1], -edge[:, 0]], axis=1)   # outward, unnormalised
+    slack = np.sum(normal * (piece - origin), axis=1)      # ≥ 0 where origin is inside
+    rate = normal @ u
+    lo, hi = -np.inf, np.inf
+    for s_, r_ in zip(slack, rate):
+      if r_ > 0:
+        hi = min(hi, s_ / r_)
+      elif r_ < 0:
+        lo = max(lo, s_ / r_)
+      elif s_ < 0:
+        lo, hi = np.inf, -np.inf
+    spans.append((max(lo, 0.0), hi))
+  reach, grown = 0.0, True
+  tol = 1e-12 * (1.0 + max(float(np.max(np.abs(p))) for p in pieces))
+  if not any(lo <= tol and hi >= -tol for lo, hi in spans):
+    return 0.0
+  while grown:
+    grown = False
+    for lo, hi in spans:
+      if lo <= reach + tol and hi > reach + tol:
+        reach, grown = hi, True
+  return reach
 
 
 def capture_regions(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_time):
@@ -214,6 +311,58 @@ def capture_regions(corners, stance, cmp_offset_max, step_min, step_max, omega, 
   v = _check(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_time)
   s1, c1 = _relative_regions(**v)
   return CaptureRegions(zero_step=s1 + v["stance"], one_step=c1 + v["stance"])
+
+
+def n_step_regions(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_time,
+                   steps):
+  """The 0- to N-step capture regions of the right foot as stance (the module docstring).
+
+  Args:
+    corners, stance, cmp_offset_max, step_min, step_max, omega: as in `capture_regions`
+      (step_min, step_max: the right foot as stance; the left foot's are mirrored in y).
+    swing_time: () or (K,) s: each step takes one of these, the next swing starting at
+      heel strike.
+    steps: N ≥ 0.
+
+  Returns:
+    [C_0, …, C_N]: C_k a list of CCW convex polygons, world frame, m, whose union is the
+    k-step capture region (C_0 and C_1 those of `capture_regions`).
+
+  Raises:
+    ValueError naming the field, as `capture_regions`; steps not an integer ≥ 0.
+  """
+  times = np.atleast_1d(_array("swing_time", swing_time))
+  if times.ndim != 1 or times.size == 0:
+    raise ValueError(f"swing_time: expected one time or a list of them, got shape {times.shape}")
+  for t in times:
+    v = _check(corners, stance, cmp_offset_max, step_min, step_max, omega, t)
+  if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+    raise ValueError(f"steps: expected an integer ≥ 0, got {steps!r}")
+  del v["swing_time"]
+  regions = _n_step_relative(**v, swing_times=times.tolist(),
+                             steps=max(int(steps), 1))[:int(steps) + 1]
+  return [[piece + v["stance"] for piece in pieces] for pieces in regions]
+
+
+def n_step_bounds(directions, corners, stance, cmp_offset_max, step_min, step_max, omega,
+                  swing_time, steps):
+  """How far from `stance` along each direction the k-step capture regions reach, m.
+
+  Args: `directions` (n_dir,) angles θ, rad, world frame, 0 = +x; the rest as in
+  `n_step_regions`.
+
+  Returns:
+    (steps + 1, n_dir) float64: row k the distance along each ray from the stance point
+    that C_k holds without a gap, m; row 0 and 1 `capture_bounds`'s.
+  """
+  theta = _array("directions", directions)
+  if theta.ndim > 1:
+    raise ValueError(f"directions: expected angles of shape (n_dir,), got {theta.shape}")
+  u = np.stack([np.cos(np.atleast_1d(theta)), np.sin(np.atleast_1d(theta))], -1)
+  regions = n_step_regions(corners, stance, cmp_offset_max, step_min, step_max, omega,
+                           swing_time, steps)
+  origin = np.asarray(stance, float)
+  return np.array([[_ray_reach(origin, d, pieces) for d in u] for pieces in regions])
 
 
 def capture_bounds(directions, corners, stance, cmp_offset_max, step_min, step_max, omega,

@@ -22,6 +22,10 @@ The .npz schema (a contract):
   analytic_offset (n_dir,): the 1-step bound (dcm space; the union over the swing
     times a step may take, each with its step box cut to the swing foot's reach,
     `swing_speed`; the 0-step bound is analytic_zero_step);
+    analytic_steps (max_steps + 1, n_dir), dcm space: row k the k-step bound
+    (`capturability.n_step_bounds`), each step taking any of the swing times, within
+    the step box alone (the reach is not applied: where `swing_speed` is set, an outer
+    bound);
     push space: analytic_zero_step_magnitude, the largest push held without a
     step (in push_unit, at the first duration);
   config: JSON, everything needed to rerun (`CaptureConfig`).
@@ -460,7 +464,10 @@ def analytic(config: CaptureConfig, directions):
         d1 = np.maximum(d1, capturability.capture_bounds(
             directions, corners, config.stance, config.cmp_offset_max, lo, hi, config.omega,
             swing)[1])
-    return {"analytic_offset": d1, "analytic_zero_step": d0}
+    steps = capturability.n_step_bounds(
+        directions, corners, config.stance, config.cmp_offset_max, config.step_min,
+        config.step_max, config.omega, config_lib.swing_times(config), config.max_steps)
+    return {"analytic_offset": d1, "analytic_zero_step": d0, "analytic_steps": steps}
   # Push space, no step. A push F along u for τ, from rest at o (the feet's mean), gives
   # ξ(τ) − o = (e^{ωτ} − 1)(F u/(mω²) − (r̄ − o)), r̄ in H = double-support polygon ⊕ B
   # (the CMP's weighted mean over the push). The CMP holds ξ(τ) iff it lies in H, so
@@ -611,6 +618,9 @@ def _draw(fig, ax, result: dict, config: CaptureConfig, title: str):
             label="analytic 1-step bound")
     ax.plot(closed(directions), closed(result["analytic_zero_step"]), "k--", lw=1,
             label="analytic 0-step bound")
+    if config.max_steps >= 2 and "analytic_steps" in result:
+      ax.plot(closed(directions), closed(result["analytic_steps"][config.max_steps]), "k:",
+              lw=1.5, label=f"analytic {config.max_steps}-step bound (step box)")
     unit = "initial DCM offset from the stance foot (m)"
   else:
     ax.plot(closed(directions), closed(np.minimum(result["analytic_zero_step_magnitude"],

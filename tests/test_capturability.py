@@ -7,7 +7,7 @@ import pytest
 
 from dcmjax import polygon
 from dcmjax.capturability import (capture_bounds, capture_regions, convex_hull, minkowski_sum,
-                                  ray_exit)
+                                  n_step_bounds, n_step_regions, ray_exit)
 from envs.lip import lip_step
 
 OMEGA = np.sqrt(9.81 / 0.94)
@@ -133,6 +133,120 @@ def test_koolen_disk_foot_with_box_steps_exact():
   np.testing.assert_allclose(d0, r, rtol=1e-12)
   np.testing.assert_allclose(d1, r + L / a * np.where(np.arange(8) % 2, np.sqrt(2), 1.0),
                              rtol=1e-12)
+
+
+# N steps.
+
+def test_n_step_regions_are_koolens_margins_along_the_axes():
+  """A rectangle foot ± (h + b) with a symmetric step box [−ℓ, ℓ]²: every region is a union
+  of axis-aligned rectangles, so along ±x and ±y its reach is its support, and the
+  recursion is Koolen et al.'s d_N = (d_{N−1} − r + ℓ)/a + r, d_0 = r, with r = h + b per
+  axis (the feet alternate, but the mirrored box is the same)."""
+  rng = np.random.default_rng(1)
+  axes = np.array([0.0, np.pi / 2, np.pi, -np.pi / 2])
+  for _ in range(10):
+    stance, h = rng.normal(size=2), rng.uniform(0.02, 0.12, 2)
+    b, ell = rng.uniform(0.0, 0.05, 2), rng.uniform(0.1, 0.8, 2)
+    omega, T = rng.uniform(2.5, 4.0), rng.uniform(0.2, 0.7)
+    a = np.exp(omega * T)
+    d = n_step_bounds(axes, polygon.rectangle(stance, *(2 * h)), stance, b, -ell, ell,
+                      omega, T, 4)
+    r = np.tile(h + b, 2)
+    ell = np.tile(ell, 2)
+    margin = r.copy()
+    for n in range(5):
+      np.testing.assert_allclose(d[n], margin, rtol=1e-12)
+      margin = (margin - r + ell) / a + r
+
+
+def test_n_step_regions_nest_and_start_from_the_one_step_ones():
+  theta = _angles(24)
+  for p in _problems():
+    regions = n_step_regions(**p, steps=3)
+    one = capture_regions(**p)
+    np.testing.assert_allclose(regions[0][0], one.zero_step, atol=1e-15)
+    np.testing.assert_allclose(regions[1][0], one.one_step, atol=1e-15)
+    assert [len(r) <= max(k, 1) for k, r in enumerate(regions)] == [True] * 4
+    d = n_step_bounds(theta, **p, steps=3)
+    np.testing.assert_allclose(d[:2], capture_bounds(theta, **p), atol=1e-12)
+    assert np.all(np.diff(d, axis=0) >= -1e-12)
+  d = n_step_bounds(theta, **EXAMPLE, steps=3)
+  assert np.any(d[2] > d[1] + 0.02) and np.any(d[3] > d[2] + 1e-3)
+
+
+def test_several_swing_times_reach_at_least_as_far_as_each():
+  """Each step taking any of several swing times: at least each time's own region, and for
+  one step the union of the one-step regions (each holds the stance, so along a ray the
+  largest)."""
+  theta = _angles(24)
+  for p in _problems(4):
+    times = [0.6 * p["swing_time"], p["swing_time"]]
+    both = n_step_bounds(theta, **{**p, "swing_time": times}, steps=3)
+    each = [n_step_bounds(theta, **{**p, "swing_time": t}, steps=3) for t in times]
+    assert np.all(both >= np.maximum(*each) - 1e-12)
+    np.testing.assert_allclose(both[1], np.maximum(each[0][1], each[1][1]), atol=1e-12)
+
+
+def _two_step_plan(p, xi0):
+  """A two-step strategy for ξ0 by linear programming over the raw constraints, or None:
+  the swing CMP r1 ∈ S1 = P ⊕ B, the footstep f − s ∈ Δ, the second swing's CMP
+  f + r2 with r2 ∈ S1 − s, and d ∈ conv({0} ∪ Δ') (Δ' the step box mirrored in y) with
+  a ξ0 − (a − 1) r1 − f = r2 + d/a: each a convex combination of corners."""
+  from scipy.optimize import linprog
+  a = np.exp(p["omega"] * p["swing_time"])
+  s = p["stance"]
+  s1 = _sums(p["corners"], _box(p["cmp_offset_max"]))                  # world, about s
+  lo, hi = p["step_min"], p["step_max"]
+  delta = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+  mirrored = np.vstack([np.zeros(2), delta * [1.0, -1.0]])
+  # Variables: weights w1 (S1), w2 (S1 − s), wf (Δ corners), wd (conv(0 ∪ Δ')).
+  blocks = [(a - 1.0) * s1, s1 - s, delta + s, mirrored / a]
+  sizes = [len(b) for b in blocks]
+  A_eq = np.zeros((2 + 4, sum(sizes)))
+  A_eq[:2] = np.hstack([b.T for b in blocks])
+  col = 0
+  for k, n in enumerate(sizes):
+    A_eq[2 + k, col:col + n] = 1.0
+    col += n
+  b_eq = np.concatenate([a * xi0, np.ones(4)])
+  res = linprog(np.zeros(sum(sizes)), A_eq=A_eq, b_eq=b_eq, bounds=(0, None), method="highs")
+  if res.status != 0:
+    return None
+  w = np.split(res.x, np.cumsum(sizes)[:-1])
+  # d = λ δ' with λ = 1 − (weight of 0) and δ' ∈ Δ' the mean of the box corners' weights.
+  lam = 1.0 - w[3][0]
+  second = w[3][1:] @ mirrored[1:] / lam if lam > 1e-12 else mirrored[1]
+  return w[0] @ s1, w[2] @ (delta + s), w[1] @ (s1 - s), second
+
+
+def test_two_step_region_against_a_planned_and_replayed_strategy():
+  """Just inside the 2-step bound, where the 1-step region does not reach, a strategy found
+  by linear programming on the raw constraints, replayed in the plant (`lip_step`) for two
+  swings, lands the DCM where the last double support holds it; just outside, neither the
+  1-step region nor any such strategy holds ξ0."""
+  theta = _angles(16)
+  for p in _problems():
+    d = n_step_bounds(theta, **p, steps=2)
+    s, a = p["stance"], np.exp(p["omega"] * p["swing_time"])
+    u = np.stack([np.cos(theta), np.sin(theta)], -1)
+    for k in np.flatnonzero(d[2] > d[1] + 1e-3):
+      inside = s + 0.995 * d[2, k] * u[k]
+      plan = _two_step_plan(p, inside)
+      assert plan is not None, (k, theta[k])
+      r1, f, r2, second = plan
+      xi = inside
+      for cmp in (r1, f + r2):  # two swings, each under its held CMP
+        com, vel, _ = lip_step(xi, np.zeros(2), cmp, np.zeros(2), p["omega"], 1.0,
+                               p["swing_time"])
+        xi = np.asarray(com) + np.asarray(vel) / p["omega"]
+      # The second step lands at f + δ': conv(P_f ∪ P_{f + δ'}) ⊕ B must hold ξ.
+      assert np.all((p["step_min"][0] - 1e-9 <= second[0]) & (second[0] <= p["step_max"][0] + 1e-9))
+      held = _landing_support({**p, "corners": p["corners"] + (f - s)}, second[None])[0]
+      assert _in_hull(xi, held, tol=1e-9), (k, theta[k])
+    for k in range(len(theta)):
+      outside = s + 1.005 * d[2, k] * u[k]
+      assert _two_step_plan(p, outside) is None, (k, theta[k])
+      assert not _in_hull(outside, capture_regions(**p).one_step[None])[0], (k, theta[k])
 
 
 # The pieces.
@@ -338,6 +452,14 @@ def test_bad_input_names_the_field(field, change):
     capture_bounds(_angles(4), **{**EXAMPLE, **change})
   with pytest.raises(ValueError, match=field):
     capture_regions(**{**EXAMPLE, **change})
+  with pytest.raises(ValueError, match=field):
+    n_step_bounds(_angles(4), **{**EXAMPLE, **change}, steps=2)
+
+
+@pytest.mark.parametrize("steps", [-1, 1.5, True, "2"])
+def test_bad_step_count_names_it(steps):
+  with pytest.raises(ValueError, match="steps: expected an integer ≥ 0"):
+    n_step_regions(**EXAMPLE, steps=steps)
 
 
 def test_bad_directions_and_points():

@@ -67,6 +67,28 @@ def test_shorter_swings_fill_the_larger_one_step_region(dcm_maps, tmp_path):
   assert stepped.sum() > 20 and np.all(travel <= 1.0 * duration[:, None] + 1e-4)
 
 
+@pytest.mark.parametrize("steps", [2, 3])
+def test_n_step_map_stays_inside_the_n_step_region_and_covers_it(steps, tmp_path):
+  """With up to N steps of the default swing times, the step box alone (no reach limit)
+  and weights for reach, the map recovers no initial DCM more than a grid cell beyond the
+  exact N-step region (`capturability.n_step_bounds`), at least 85% of the grid points
+  inside it in every direction, and some beyond the 1-step region."""
+  config = capture.CaptureConfig(space="dcm", directions=8, offset=(0.0, 0.6, 61),
+                                 horizon=4.0, max_steps=steps, swing_speed=None, **REACH)
+  result = capture.run(config, str(tmp_path / "n.npz"), progress=False)
+  offsets, recovered = result["offset"], result["recovered"]
+  cell = offsets[1] - offsets[0]
+  bound = result["analytic_steps"][steps]
+  assert result["analytic_steps"].shape == (steps + 1, 8)
+  assert np.all(np.diff(result["analytic_steps"], axis=0) >= -1e-12)
+  for j, row in enumerate(recovered):
+    assert np.all(offsets[row] <= bound[j] + cell), np.degrees(result["direction"][j])
+  inside = offsets[None] <= bound[:, None]
+  cover = (recovered & inside).sum(1) / inside.sum(1)
+  assert np.all(cover >= 0.85), cover
+  assert np.any(recovered & (offsets[None] > result["analytic_offset"][:, None] + cell))
+
+
 def reach_per_direction(result):
   """The first offset that fails, per direction (the recovered set's radius)."""
   offsets, recovered = result["offset"], result["recovered"]
