@@ -7,7 +7,13 @@ imports, qpax vmapped over the same problems in quadprog's variables. Every
 solver's plan is checked against the float64 quadprog reference on the first
 `--ref` problems. Prints one markdown table.
 
-  PYTHONPATH=. python benchmarks/bench_step.py [--quick] [--corners N]
+`--timing B` adds a second table: the QP with the swing time a variable
+(`StepProblem.swing_time_min`), batch B, beside the fixed-time solve of the same
+problems in the same run and the quadprog reference (tests/reference.py:
+quadprog over a sweep of swing times refined by Brent's method), on the first
+`--timing-ref` problems.
+
+  PYTHONPATH=. python benchmarks/bench_step.py [--quick] [--corners N] [--timing B]
 """
 
 import argparse
@@ -31,7 +37,8 @@ import quadprog  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from reference import quadprog_matrices, random_problem, solve_quadprog  # noqa: E402
+from reference import (quadprog_matrices, random_problem, random_timing_problem,  # noqa: E402
+                       solve_quadprog, solve_quadprog_timing)
 
 from common import machine  # noqa: E402
 from dcmjax import step  # noqa: E402
@@ -135,6 +142,48 @@ def plan_x(plan):
                          np.asarray(plan.cmpf, np.float64)], axis=-1)
 
 
+def timing_table(batch, n_ref, corners, seed, compile_notes):
+  """Rows (solver, dtype, batch, s per QP, worst footstep error m, worst T error s,
+  worst F rel. error) for the QP with the swing time a variable, its fixed-time solve at
+  T₀ and the quadprog sweep."""
+  rng = np.random.default_rng(seed + 1)
+  problems = [random_timing_problem(rng, corners) for _ in range(batch)]
+  n_ref = min(n_ref, batch)
+  log(f"timing the quadprog sweep on {n_ref} problems")
+  t0 = time.perf_counter()
+  refs = [solve_quadprog_timing(**p) for p in problems[:n_ref]]
+  sweep_s = (time.perf_counter() - t0) / n_ref
+  rows = [("quadprog sweep + Brent (tests/reference.py)", "float64", n_ref, sweep_s, 0.0, 0.0,
+           0.0)]
+  solve = jax.jit(jax.vmap(step.solve))
+  fixed_fields = [k for k in problems[0] if k not in ("swing_time_min", "swing_time_max",
+                                                      "timing_weight")]
+  for dtype in (jnp.float32, jnp.float64):
+    name = jnp.dtype(dtype).name
+    pb = stack_problem(problems, dtype)
+    fixed = stack_problem([{k: p[k] for k in fixed_fields} for p in problems], dtype)
+    for label, arg in (("dcmjax jit(vmap), swing time a variable", pb),
+                       ("dcmjax jit(vmap), fixed at T₀ (the same problems)", fixed)):
+      log(f"timing {label} {name} batch {batch}")
+      sec, comp, reps = time_call(solve, arg)
+      compile_notes.append(f"{label} {name} batch {batch}: compile+first {comp:.2f} s, "
+                           f"{reps} repeats")
+      if arg is fixed:
+        rows.append((label, name, batch, sec / batch, float("nan"), float("nan"),
+                     float("nan")))
+        continue
+      plan = solve(arg)
+      foot = np.asarray(plan.footstep, np.float64)[:n_ref]
+      t = np.asarray(plan.swing_time, np.float64)[:n_ref]
+      cost = np.asarray(plan.cost, np.float64)[:n_ref]
+      ref_cost = np.array([r["cost"] for r in refs])
+      rows.append((label, name, batch, sec / batch,
+                   float(np.max(np.linalg.norm(foot - [r["footstep"] for r in refs], axis=1))),
+                   float(np.max(np.abs(t - [r["swing_time"] for r in refs]))),
+                   float(np.max(np.abs(cost - ref_cost) / np.maximum(ref_cost, COST_FLOOR)))))
+  return rows
+
+
 def source_version():
   """The git commit, and the sha256 of dcmjax/step.py as imported (with a dirty flag)."""
   path = os.path.abspath(step.__file__)
@@ -164,6 +213,10 @@ def main():
   parser.add_argument("--no-qpax", action="store_true")
   parser.add_argument("--no-async-dispatch", action="store_true",
                       help="jax_cpu_enable_async_dispatch=False: lower latency for small calls")
+  parser.add_argument("--timing", type=lambda s: int(float(s)), default=0, metavar="B",
+                      help="also time the QP with the swing time a variable at batch B")
+  parser.add_argument("--timing-ref", type=int, default=200,
+                      help="problems checked against the quadprog sweep (default 200)")
   args = parser.parse_args()
   if args.no_async_dispatch:
     jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -284,6 +337,23 @@ def main():
         f"1e-5, max_iter 30) on matrices built beforehand. "
         f"{sum(r['cost'] < COST_FLOOR for r in reference)} of {n_ref} reference costs "
         f"are below the floor.")
+  if args.timing:
+    print()
+    print("The swing time a variable (`swing_time_min`, `swing_time_max`, `timing_weight`; "
+          "tests/reference.py's random_timing_problem):")
+    print()
+    print("| solver | dtype | batch | µs/QP | QPs/s | worst footstep error (m) | worst T error (s) "
+          "| worst F rel. error |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for solver, name, batch, sec, foot, terr, ferr in timing_table(
+        args.timing, args.timing_ref, args.corners, args.seed, compile_notes):
+      show = lambda x: "—" if np.isnan(x) else f"{x:.2e}"
+      print(f"| {solver} | {name} | {batch:,} | {sec * 1e6:.3g} | {1 / sec:,.0f} | {show(foot)} "
+            f"| {show(terr)} | {show(ferr)} |")
+    print()
+    print("Errors against the quadprog sweep on its problems; the footstep and T where the "
+          "least of F(T) is flat are not unique, so the worst errors there measure flatness, "
+          "not the solver (tests/test_step_timing.py checks them where the least is sharp).")
   print()
   for note in compile_notes:
     print(f"- {note}")

@@ -149,7 +149,7 @@ def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, sta
   dtype = obs.com.dtype
   # A placeholder trajectory (unused until a step starts): a plan at the CoM.
   still = step.StepPlan(*[obs.com[:2]] * 5, *[jnp.zeros((), dtype)] * 2, jnp.asarray(False),
-                        jnp.zeros(robot.foot.shape[0], dtype))
+                        jnp.zeros(robot.foot.shape[0], dtype), params.timing.swing)
   traj = trajectory.plan_trajectory(still, obs.com, obs.com, observed_omega(obs)[0], obs.com[:2],
                                     robot.height, params.timing)
   no = jnp.asarray(False)

@@ -115,6 +115,11 @@ class StepProblem(NamedTuple):
     Q, R, C: (2,) the Eq. 12 weights per axis (≥ 0).
     corner_mask: optional (N,) bool, False for padding corners (see
       `polygon.pad_corners`).
+    swing_time_min, swing_time_max, timing_weight: optional, all three or none.
+      Given, the swing time T is a decision variable too, in [swing_time_min,
+      swing_time_max] (s), and the cost gains W (e^{ωT} − e^{ωT₀})², W =
+      timing_weight (≥ 0, the cost's units per unit of e^{ωT} squared), T₀ =
+      swing_time (see `solve`).
   """
   xi0: jax.Array
   omega: jax.Array
@@ -128,6 +133,9 @@ class StepProblem(NamedTuple):
   R: jax.Array
   C: jax.Array
   corner_mask: Optional[jax.Array] = None
+  swing_time_min: Optional[jax.Array] = None
+  swing_time_max: Optional[jax.Array] = None
+  timing_weight: Optional[jax.Array] = None
 
 
 class StepPlan(NamedTuple):
@@ -139,13 +147,14 @@ class StepPlan(NamedTuple):
     cmpf: (2,) r_cmp,f, m.
     footstep: (2,) the recovery footstep, m.
     xi_f: (2,) DCM at heel strike (Eq. 10), m.
-    cost: () J of Eq. 12 at this plan (ξ_f by Eq. 10); the float's largest value
-      where J does not fit it.
+    cost: () J of Eq. 12 at this plan (ξ_f by Eq. 10), plus the timing term where the
+      swing time is a variable; the float's largest value where it does not fit.
     gap: () an upper bound on cost − J*, the optimal cost, in the precision used
       (see the module docstring); the float's largest value where it does not fit.
     converged: () bool: the plan is feasible and optimal to 1e-3 relative, or to
-      rounding where J* = 0 (the module docstring has the test).
+      rounding where J* = 0 (the module docstring has the test), for its swing time.
     beta: (N,) CoP weights on the corners (Eq. 13).
+    swing_time: () T, s: the problem's, or the one chosen where it is a variable.
   """
   cop: jax.Array
   cmp0: jax.Array
@@ -156,6 +165,7 @@ class StepPlan(NamedTuple):
   gap: jax.Array
   converged: jax.Array
   beta: jax.Array
+  swing_time: jax.Array
 
 
 class _Reduced(NamedTuple):
@@ -787,7 +797,76 @@ def solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") ->
 
   The entry point for traced callers (the controller): check the batch with
   `check_problem` beforehand. Arguments as for `solve_step`.
+
+  With the swing time a variable (`StepProblem.swing_time_min` given) the cost
+  F(T) = J*(T) + W (e^{ωT} − e^{ωT₀})², J*(T) the optimum at swing time T, is
+  minimised over [swing_time_min, swing_time_max]: F at `TIMING_GRID` evenly spaced
+  times (each an exact solve, with at least `TIMING_LINE_SEARCH` line-search
+  iterations), then `TIMING_ITERATIONS` golden-section steps on the interval around
+  the least, the plan that of the least F met. J*(T) need not be
+  convex in T (nor in e^{ωT}: Eq. 10 couples it with r_cmp,0), hence the grid. The
+  certificate is the plan's at its swing time; derivatives hold the chosen T fixed.
   """
+  if problem.swing_time_min is None:
+    return _solve_fixed(problem, iterations, boundary)
+  return _solve_timing(problem, iterations, boundary)
+
+
+TIMING_GRID = 16        # swing times tried over [swing_time_min, swing_time_max]
+TIMING_ITERATIONS = 32  # golden-section steps on the interval around the best of them (it
+                        # shrinks by 0.618 a step: to 2e-7 of its width)
+TIMING_LINE_SEARCH = 16  # each solve's line-search budget at least this: a plan short of
+                         # its optimum at one T would send the golden section astray
+_GOLDEN = (5.0 ** 0.5 - 1.0) / 2.0  # a Python float: it keeps float32 float32
+
+
+def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
+  fixed = problem._replace(swing_time_min=None, swing_time_max=None, timing_weight=None)
+  iterations = max(iterations, TIMING_LINE_SEARCH)
+  dtype = jnp.result_type(problem.xi0)
+  fin = jnp.finfo(dtype)
+  largest = float(np.log(np.finfo(dtype).max)) - 1.0
+  tau = lambda t: jnp.exp(jnp.minimum(problem.omega * t, largest))
+  nominal = tau(problem.swing_time)
+  sg = jax.lax.stop_gradient
+
+  def with_timing(cost, t):  # F = J + W (e^{ωT} − e^{ωT₀})², a zero weight no cost
+    timing = problem.timing_weight * (tau(t) - nominal) ** 2
+    return jnp.minimum(cost + jnp.where(problem.timing_weight > 0, timing, 0.0), fin.max)
+
+  total = lambda t: with_timing(
+      _solve_fixed(fixed._replace(swing_time=t), iterations, boundary).cost, t)
+
+  lo, hi = sg(problem.swing_time_min), sg(problem.swing_time_max)
+  share = jnp.linspace(0.0, 1.0, TIMING_GRID, dtype=dtype)
+  grid = lo + (hi - lo) * share
+  values = jax.vmap(lambda t: total(sg(t)))(grid)
+  k = jnp.argmin(values)
+  left, right = grid[jnp.maximum(k - 1, 0)], grid[jnp.minimum(k + 1, TIMING_GRID - 1)]
+  # Golden section on [left, right], the best point met carried along.
+  c = right - _GOLDEN * (right - left)
+  d = left + _GOLDEN * (right - left)
+  start = (left, right, c, d, sg(total(c)), sg(total(d)), grid[k], values[k])
+
+  def body(_, state):
+    left, right, c, d, fc, fd, best_t, best_f = state
+    lower = fc <= fd          # the least lies in [left, d]
+    left, right = jnp.where(lower, left, c), jnp.where(lower, d, right)
+    probe = jnp.where(lower, right - _GOLDEN * (right - left), left + _GOLDEN * (right - left))
+    fp = sg(total(probe))
+    c, d = jnp.where(lower, probe, d), jnp.where(lower, c, probe)
+    fc, fd = jnp.where(lower, fp, fd), jnp.where(lower, fc, fp)
+    better = fp < best_f
+    return (left, right, c, d, fc, fd, jnp.where(better, probe, best_t),
+            jnp.where(better, fp, best_f))
+
+  best_t = jax.lax.fori_loop(0, TIMING_ITERATIONS, body, start)[6]
+  plan = _solve_fixed(fixed._replace(swing_time=sg(best_t)), iterations, boundary)
+  return plan._replace(cost=with_timing(plan.cost, plan.swing_time))
+
+
+def _solve_fixed(problem: StepProblem, iterations, boundary) -> StepPlan:
+  """The plan for the problem's own swing time (the module docstring)."""
   dtype = jnp.result_type(problem.xi0)
   fin = jnp.finfo(dtype)
   corners_abs = polygon.fill_masked(problem.corners, problem.corner_mask)
@@ -828,7 +907,8 @@ def solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") ->
       cop=cop, cmp0=cmp0, cmpf=cmpf, footstep=footstep, xi_f=finite(w_dcm + cmp0),
       cost=jnp.where(jnp.isfinite(cost), cost, fin.max), gap=gap,
       converged=converged & jnp.isfinite(cost),
-      beta=polygon.cop_weights((cop - origin) / length, corners))
+      beta=polygon.cop_weights((cop - origin) / length, corners),
+      swing_time=problem.swing_time)
 
 
 
@@ -860,6 +940,7 @@ def solve_step(problem: StepProblem, iterations: int = 10, boundary: str = "walk
 
 
 _VECTORS = ("xi0", "stance", "cmp_offset_max", "step_min", "step_max", "Q", "R", "C")
+_TIMING = ("swing_time_min", "swing_time_max", "timing_weight")
 
 
 def check_problem(problem: StepProblem) -> StepProblem:
@@ -875,9 +956,14 @@ def check_problem(problem: StepProblem) -> StepProblem:
   if not isinstance(problem, StepProblem):
     raise ValueError(f"expected a StepProblem, got {type(problem).__name__}")
   fields = problem._asdict()
+  timing = [name for name in _TIMING if fields[name] is not None]
+  if timing and len(timing) < len(_TIMING):
+    missing = [name for name in _TIMING if fields[name] is None]
+    raise ValueError(f"{missing[0]}: the swing time is a variable only with all of "
+                     f"{', '.join(_TIMING)} given")
   values = {}
   for name, value in fields.items():
-    if name == "corner_mask":
+    if name == "corner_mask" or value is None:
       continue
     try:
       values[name] = np.asarray(value, dtype=float)
@@ -886,7 +972,7 @@ def check_problem(problem: StepProblem) -> StepProblem:
     if not np.all(np.isfinite(values[name])):
       raise ValueError(f"{name}: contains NaN or inf")
   batch = values["omega"].shape
-  for name in ("swing_time",):
+  for name in ("swing_time",) + tuple(timing):
     if values[name].shape != batch:
       raise ValueError(f"{name}: shape {values[name].shape} does not match omega's {batch}")
   for name in _VECTORS:
@@ -900,6 +986,13 @@ def check_problem(problem: StepProblem) -> StepProblem:
     raise ValueError("omega: must be > 0")
   if np.any(values["swing_time"] <= 0):
     raise ValueError("swing_time: must be > 0")
+  if timing:
+    if np.any(values["swing_time_min"] <= 0):
+      raise ValueError("swing_time_min: must be > 0")
+    if np.any(values["swing_time_min"] > values["swing_time_max"]):
+      raise ValueError("swing_time_min: exceeds swing_time_max")
+    if np.any(values["timing_weight"] < 0):
+      raise ValueError("timing_weight: must be ≥ 0")
   for name in ("Q", "R", "C", "cmp_offset_max"):
     if np.any(values[name] < 0):
       raise ValueError(f"{name}: must be ≥ 0")
@@ -913,8 +1006,9 @@ def check_problem(problem: StepProblem) -> StepProblem:
     if mask.dtype != bool:
       raise ValueError("corner_mask: must be boolean")
   polygon.check_polygon("corners", corners, mask)
-  dtype = jnp.result_type(*[jnp.asarray(v) for k, v in fields.items() if k != "corner_mask"])
+  numbers = {k: v for k, v in fields.items() if k != "corner_mask" and v is not None}
+  dtype = jnp.result_type(*[jnp.asarray(v) for v in numbers.values()])
   if not jnp.issubdtype(dtype, jnp.floating):
     dtype = jnp.result_type(float)
-  cast = {k: jnp.asarray(v, dtype) for k, v in fields.items() if k != "corner_mask"}
+  cast = {k: jnp.asarray(v, dtype) for k, v in numbers.items()}
   return StepProblem(**cast, corner_mask=None if mask is None else jnp.asarray(mask))

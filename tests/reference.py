@@ -56,6 +56,29 @@ def solve_quadprog(**problem):
               violation=float(np.max(np.maximum(lo - Cm.T @ x, 0.0))))
 
 
+def solve_quadprog_timing(swing_time_min, swing_time_max, timing_weight, grid=61, **problem):
+  """The plan with the swing time a variable, by quadprog: F(T) = J*(T) + W (e^{ωT} −
+  e^{ωT₀})² on `grid` evenly spaced times, then Brent's method (scipy) on the interval
+  around the least. The dict of `solve_quadprog` at the chosen T, with `swing_time` and
+  `cost` = F there."""
+  from scipy.optimize import minimize_scalar
+  omega, nominal = problem["omega"], np.exp(problem["omega"] * problem["swing_time"])
+  timing = lambda t: timing_weight * (np.exp(omega * t) - nominal) ** 2
+  total = lambda t: solve_quadprog(**{**problem, "swing_time": t})["cost"] + timing(t)
+  times = np.linspace(swing_time_min, swing_time_max, grid)
+  values = [total(t) for t in times]
+  k = int(np.argmin(values))
+  best = times[k]
+  left, right = times[max(k - 1, 0)], times[min(k + 1, grid - 1)]
+  if right > left:
+    found = minimize_scalar(total, bounds=(left, right), method="bounded",
+                            options={"xatol": 1e-13})
+    if found.fun < values[k]:
+      best = found.x
+  plan = solve_quadprog(**{**problem, "swing_time": best})
+  return dict(plan, swing_time=float(best), cost=plan["cost"] + timing(best))
+
+
 def random_polygon(rng, n, center, radius):
   """A random strictly convex counter-clockwise polygon of n corners."""
   while True:
@@ -84,3 +107,13 @@ def random_problem(rng, n_corners=None):
       corners=corners, cmp_offset_max=rng.uniform(0.0, 0.1, 2) if rng.uniform() < 0.8
       else np.full(2, 1.0), step_min=step_lo, step_max=step_hi,
       Q=10 ** rng.uniform(-3, 1, 2), R=10 ** rng.uniform(-3, 1, 2), C=10 ** rng.uniform(-3, 1, 2))
+
+
+def random_timing_problem(rng, n_corners=None):
+  """`random_problem` with the swing time a variable: a window about T₀ and a timing
+  weight from none to dominant."""
+  p = random_problem(rng, n_corners)
+  lo = rng.uniform(0.15, p["swing_time"])
+  hi = rng.uniform(p["swing_time"], 0.9)
+  weight = 0.0 if rng.uniform() < 0.15 else 10 ** rng.uniform(-5, 0)
+  return dict(p, swing_time_min=lo, swing_time_max=hi, timing_weight=weight)

@@ -124,8 +124,7 @@ def test_paper_planning_example():
                         polygon.rectangle(stance, 0.2, 0.1), np.full(2, 0.05), np.full(2, -1.0),
                         np.full(2, 1.0), np.full(2, 1e-3), np.array([5.0, 0.3]), np.full(2, 0.1))
   plan = solve_step(problem)
-  fields = problem._asdict()
-  del fields["corner_mask"]
+  fields = {k: v for k, v in problem._asdict().items() if v is not None}
   ref = solve_quadprog(**{k: np.asarray(v) for k, v in fields.items()})
   np.testing.assert_allclose(plan.footstep, ref["footstep"], atol=1e-8)
   # The paper reports [0.475, 0.152] m; this formulation gives about [0.45, 0.15].
