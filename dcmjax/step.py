@@ -846,7 +846,11 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   # Golden section on [left, right], the best point met carried along.
   c = right - _GOLDEN * (right - left)
   d = left + _GOLDEN * (right - left)
-  start = (left, right, c, d, sg(total(c)), sg(total(d)), grid[k], values[k])
+  fc, fd = sg(total(c)), sg(total(d))
+  best_t = jnp.where(fc < values[k], c, grid[k])
+  best_f = jnp.minimum(fc, values[k])
+  best_t, best_f = jnp.where(fd < best_f, d, best_t), jnp.minimum(fd, best_f)
+  start = (left, right, c, d, fc, fd, best_t, best_f)
 
   def body(_, state):
     left, right, c, d, fc, fd, best_t, best_f = state
