@@ -463,7 +463,7 @@ def test_step_timing_takes_the_longest_swing_that_holds_the_dcm_under_the_distur
     for T in times:
       for k in range(2):
         problem = {f: np.asarray(getattr(problems, f)[i, k], float)
-                   for f in problems._fields if f != "corner_mask"}
+                   for f in problems._fields if getattr(problems, f) is not None}
         lift = np.asarray(feet[1 - k], float) - problem["stance"]
         lo = np.maximum(problem["step_min"], lift - speed * T)
         hi = np.minimum(problem["step_max"], lift + speed * T)
