@@ -154,17 +154,28 @@ def ray_exit(origin, directions, polygon):
   hull = convex_hull(_points("polygon", polygon))
   if len(hull) < 3:
     raise ValueError("polygon: has no area (a point or a segment)")
-  edge = np.roll(hull, -1, axis=0) - hull
-  normal = np.stack([edge[:, 1], -edge[:, 0]], axis=1) / np.linalg.norm(edge, axis=1)[:, None]
-  slack = np.sum(normal * (hull - origin), axis=1)  # ≥ 0 inside, per edge
+  _, hi, slack = _spans(origin, u.reshape(-1, 2), hull)
   extent = float(np.max(hull.max(0) - hull.min(0)))
   if np.min(slack) < -_INSIDE_TOL * extent:
     raise ValueError(f"origin: {origin.tolist()} lies outside the polygon "
                      f"(by {-np.min(slack):.3g} m)")
-  slack = np.maximum(slack, 0.0)
-  rate = u.reshape(-1, 2) @ normal.T  # (n, N) outward speed towards each edge line
-  hit = np.where(rate > 0, slack / np.where(rate > 0, rate, 1.0), np.inf)
-  return np.min(hit, axis=1).reshape(shape)
+  return np.maximum(hi, 0.0).reshape(shape)
+
+
+def _spans(origin, u, hull):
+  """(lo, hi, slack): the ray origin + t u lies in the convex `hull` (CCW, with area) for t
+  in [lo, hi], each (n,) for unit directions u (n, 2) (lo > hi: for no t); slack (N,) m,
+  each edge line's distance from the origin, ≥ 0 on its inner side."""
+  edge = np.roll(hull, -1, axis=0) - hull
+  normal = np.stack([edge[:, 1], -edge[:, 0]], axis=1) / np.linalg.norm(edge, axis=1)[:, None]
+  slack = np.sum(normal * (hull - origin), axis=1)
+  rate = u @ normal.T  # (n, N) outward speed towards each edge line
+  with np.errstate(divide="ignore", invalid="ignore"):
+    t = slack / rate
+  hi = np.min(np.where(rate > 0, t, np.inf), axis=1)
+  lo = np.max(np.where(rate < 0, t, -np.inf), axis=1)
+  never = np.any((rate == 0) & (slack < 0), axis=1)
+  return np.where(never, np.inf, lo), np.where(never, -np.inf, hi), slack
 
 
 def _check(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_time):
@@ -260,33 +271,18 @@ def _n_step_relative(corners, stance, cmp_offset_max, step_min, step_max, omega,
 
 
 def _ray_reach(origin, u, pieces):
-  """How far along the unit ray origin + t u, t ≥ 0, the union of convex `pieces` holds
-  it without a gap from t = 0 (0 where no piece holds the origin)."""
-  spans = []
-  for piece in pieces:
-    edge = np.roll(piece, -1, axis=0) - piece
-    normal = np.stack([edge[:, 1], -edge[:, 0]], axis=1)   # outward, unnormalised
-    slack = np.sum(normal * (piece - origin), axis=1)      # ≥ 0 where origin is inside
-    rate = normal @ u
-    lo, hi = -np.inf, np.inf
-    for s_, r_ in zip(slack, rate):
-      if r_ > 0:
-        hi = min(hi, s_ / r_)
-      elif r_ < 0:
-        lo = max(lo, s_ / r_)
-      elif s_ < 0:
-        lo, hi = np.inf, -np.inf
-    spans.append((max(lo, 0.0), hi))
-  reach, grown = 0.0, True
+  """(n,) how far along each unit ray origin + t u, t ≥ 0 (u (n, 2)), the union of convex
+  `pieces` holds it without a gap from t = 0 (0 where no piece holds the origin)."""
+  spans = [_spans(origin, u, piece)[:2] for piece in pieces]
+  lo = np.maximum(np.stack([s[0] for s in spans], axis=1), 0.0)  # (n, pieces)
+  hi = np.stack([s[1] for s in spans], axis=1)
   tol = 1e-12 * (1.0 + max(float(np.max(np.abs(p))) for p in pieces))
-  if not any(lo <= tol and hi >= -tol for lo, hi in spans):
-    return 0.0
-  while grown:
-    grown = False
-    for lo, hi in spans:
-      if lo <= reach + tol and hi > reach + tol:
-        reach, grown = hi, True
-  return reach
+  held = np.any((lo <= tol) & (hi >= -tol), axis=1)
+  reach = np.zeros(len(u))
+  for _ in pieces:  # each pass joins the pieces that meet the reach so far
+    joined = (lo <= reach[:, None] + tol) & (hi > reach[:, None] + tol)
+    reach = np.max(np.where(joined, hi, reach[:, None]), axis=1)
+  return np.where(held, reach, 0.0)
 
 
 def capture_regions(corners, stance, cmp_offset_max, step_min, step_max, omega, swing_time):
@@ -362,7 +358,7 @@ def n_step_bounds(directions, corners, stance, cmp_offset_max, step_min, step_ma
   regions = n_step_regions(corners, stance, cmp_offset_max, step_min, step_max, omega,
                            swing_time, steps)
   origin = np.asarray(stance, float)
-  return np.array([[_ray_reach(origin, d, pieces) for d in u] for pieces in regions])
+  return np.array([_ray_reach(origin, u, pieces) for pieces in regions])
 
 
 def capture_bounds(directions, corners, stance, cmp_offset_max, step_min, step_max, omega,

@@ -52,9 +52,8 @@ class ProtocolConfig(ControllerConfig):
 
 def _check(config: ProtocolConfig):
   import envs
-  if config.model not in envs.NAMES:
-    raise ValueError(f"model: {config.model!r} is not one of {', '.join(envs.NAMES)}")
-  if config.backend is not None and "impl" not in envs.default_config(config.model):
+  known = envs.default_config(config.model)  # ValueError naming an unknown model
+  if config.backend is not None and "impl" not in known:
     raise ValueError(f"backend: the {config.model} plant has one physics; leave it out")
   if isinstance(config.trials, bool) or not isinstance(config.trials, int) or config.trials < 1:
     raise ValueError(f"trials: expected an integer ≥ 1, got {config.trials!r}")

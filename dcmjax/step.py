@@ -825,8 +825,7 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   iterations = max(iterations, TIMING_LINE_SEARCH)
   dtype = jnp.result_type(problem.xi0)
   fin = jnp.finfo(dtype)
-  largest = float(np.log(np.finfo(dtype).max)) - 1.0
-  tau = lambda t: jnp.exp(jnp.minimum(problem.omega * t, largest))
+  tau = lambda t: _growth(fixed._replace(swing_time=t))[1]   # e^{ωT}, kept finite
   nominal = tau(problem.swing_time)
   sg = jax.lax.stop_gradient
 

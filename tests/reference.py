@@ -62,9 +62,7 @@ def solve_quadprog_timing(swing_time_min, swing_time_max, timing_weight, grid=61
   around the least. The dict of `solve_quadprog` at the chosen T, with `swing_time` and
   `cost` = F there."""
   from scipy.optimize import minimize_scalar
-  omega, nominal = problem["omega"], np.exp(problem["omega"] * problem["swing_time"])
-  timing = lambda t: timing_weight * (np.exp(omega * t) - nominal) ** 2
-  total = lambda t: solve_quadprog(**{**problem, "swing_time": t})["cost"] + timing(t)
+  total = lambda t: timing_cost(t, timing_weight, **problem)
   times = np.linspace(swing_time_min, swing_time_max, grid)
   values = [total(t) for t in times]
   k = int(np.argmin(values))
@@ -76,7 +74,15 @@ def solve_quadprog_timing(swing_time_min, swing_time_max, timing_weight, grid=61
     if found.fun < values[k]:
       best = found.x
   plan = solve_quadprog(**{**problem, "swing_time": best})
-  return dict(plan, swing_time=float(best), cost=plan["cost"] + timing(best))
+  return dict(plan, swing_time=float(best), cost=total(best))
+
+
+def timing_cost(t, timing_weight, **problem):
+  """F(T) = J*(T) + W (e^{ωT} − e^{ωT₀})² by quadprog, at swing time t (the fixed
+  problem's fields, T₀ its swing_time)."""
+  omega = problem["omega"]
+  timing = timing_weight * (np.exp(omega * t) - np.exp(omega * problem["swing_time"])) ** 2
+  return solve_quadprog(**{**problem, "swing_time": t})["cost"] + timing
 
 
 def random_polygon(rng, n, center, radius):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from dcmjax import step
-from reference import (random_problem, random_timing_problem, solve_quadprog,
-                       solve_quadprog_timing)
+from reference import (random_problem, random_timing_problem, solve_quadprog_timing,
+                       timing_cost)
 
 N_PROBLEMS = 1000
 TIMING = ("swing_time_min", "swing_time_max", "timing_weight")
@@ -35,9 +35,7 @@ def sweep():
 
 def _total(p, t):
   """F(T) by quadprog at one swing time."""
-  timing = p["timing_weight"] * (np.exp(p["omega"] * t) - np.exp(p["omega"] * p["swing_time"])) ** 2
-  fixed = {k: v for k, v in p.items() if k not in TIMING}
-  return solve_quadprog(**{**fixed, "swing_time": t})["cost"] + timing
+  return timing_cost(t, p["timing_weight"], **{k: v for k, v in p.items() if k not in TIMING})
 
 
 def test_timing_plans_match_the_quadprog_sweep_in_float64(sweep):
