@@ -813,11 +813,34 @@ def solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") ->
 
 
 TIMING_GRID = 16        # swing times tried over [swing_time_min, swing_time_max]
-TIMING_ITERATIONS = 32  # golden-section steps on the interval around the best of them (it
-                        # shrinks by 0.618 a step: to 2e-7 of its width)
+TIMING_ITERATIONS = 12  # most steps of the search around the best of them (a bisection's
+                        # worst case: the interval to 2e-10 of the window)
+TIMING_TOLERANCE = 1e-9  # the search stops at this share of the window (float32: 16 ulps of
+                         # it; at least 4 ulps of T)
 TIMING_LINE_SEARCH = 16  # each solve's line-search budget at least this: a plan short of
-                         # its optimum at one T would send the golden section astray
-_GOLDEN = (5.0 ** 0.5 - 1.0) / 2.0  # a Python float: it keeps float32 float32
+                         # its optimum at one T would send the search astray
+
+
+def _cell_minimum(grid, values, slopes):
+  """Per grid cell [t_i, t_i+1]: the interior local minimum of the cubic through F and F' at
+  its ends, as (its T, its value); the value inf where the cubic has none inside."""
+  h = grid[1:] - grid[:-1]
+  p0, p1, m0, m1 = values[:-1], values[1:], slopes[:-1] * h, slopes[1:] * h
+  # The cubic's derivative in s ∈ [0, 1]: A s² + B s + m0; its minimum where 2 A s + B > 0.
+  A = 6 * (p0 - p1) + 3 * (m0 + m1)
+  B = -6 * (p0 - p1) - 4 * m0 - 2 * m1
+  disc = B * B - 4 * A * m0
+  root = jnp.sqrt(jnp.maximum(disc, 0.0))
+  # The root where the second derivative 2 A s + B = ±root is positive, in a form free of
+  # cancellation; a linear derivative (A = 0) has its root at −m0/B.
+  s = jnp.where(B < 0, (-B + root) / jnp.where(A != 0, 2 * A, 1.0),
+                2 * m0 / jnp.where(-B - root != 0, -B - root, 1.0))
+  s = jnp.where(A == 0, -m0 / jnp.where(B != 0, B, 1.0), s)
+  ok = (disc >= 0) & (s > 0) & (s < 1) & (2 * A * s + B > 0) & jnp.isfinite(s)
+  s = jnp.where(ok, s, 0.5)
+  cubic = (p0 * (1 + 2 * s) * (1 - s) ** 2 + m0 * s * (1 - s) ** 2
+           + p1 * s * s * (3 - 2 * s) + m1 * s * s * (s - 1))
+  return grid[:-1] + s * h, jnp.where(ok, cubic, jnp.inf)
 
 
 def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
@@ -826,46 +849,84 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   dtype = jnp.result_type(problem.xi0)
   fin = jnp.finfo(dtype)
   tau = lambda t: _growth(fixed._replace(swing_time=t))[1]   # e^{ωT}, kept finite
-  nominal = tau(problem.swing_time)
-  sg = jax.lax.stop_gradient
+  p = jax.lax.stop_gradient(fixed)   # the search: derivatives hold the chosen T fixed
+  weight = jax.lax.stop_gradient(problem.timing_weight)
+  nominal = tau(p.swing_time)
 
-  def with_timing(cost, t):  # F = J + W (e^{ωT} − e^{ωT₀})², a zero weight no cost
-    timing = problem.timing_weight * (tau(t) - nominal) ** 2
-    return jnp.minimum(cost + jnp.where(problem.timing_weight > 0, timing, 0.0), fin.max)
+  def evaluate(t):
+    """F(T) = J*(T) + W (e^{ωT} − e^{ωT₀})² and dF/dT, the envelope's: J*'s derivative in
+    a = e^{ωT} is ∂J/∂a at the plan, Σ 2C r3 (ξ0 − r_cmp,0), r3 = ξ_f − r_cmp,f."""
+    plan = _solve_fixed(p._replace(swing_time=t), iterations, boundary)
+    a = tau(t)
+    timing = jnp.where(weight > 0, weight * (a - nominal) ** 2, 0.0)
+    slope = jnp.sum(2 * p.C * (plan.xi_f - plan.cmpf) * (p.xi0 - plan.cmp0))
+    slope = slope + jnp.where(weight > 0, 2 * weight * (a - nominal), 0.0)
+    f = jnp.minimum(plan.cost + timing, fin.max)
+    return f, jnp.nan_to_num(slope * p.omega * a), plan.gap
 
-  total = lambda t: with_timing(
-      _solve_fixed(fixed._replace(swing_time=t), iterations, boundary).cost, t)
-
-  lo, hi = sg(problem.swing_time_min), sg(problem.swing_time_max)
-  share = jnp.linspace(0.0, 1.0, TIMING_GRID, dtype=dtype)
-  grid = lo + (hi - lo) * share
-  values = jax.vmap(lambda t: total(sg(t)))(grid)
+  lo, hi = jax.lax.stop_gradient((problem.swing_time_min, problem.swing_time_max))
+  grid = lo + (hi - lo) * jnp.linspace(0.0, 1.0, TIMING_GRID, dtype=dtype)
+  values, slopes, gaps = jax.vmap(evaluate)(grid)
   k = jnp.argmin(values)
-  left, right = grid[jnp.maximum(k - 1, 0)], grid[jnp.minimum(k + 1, TIMING_GRID - 1)]
-  # Golden section on [left, right], the best point met carried along.
-  c = right - _GOLDEN * (right - left)
-  d = left + _GOLDEN * (right - left)
-  fc, fd = sg(total(c)), sg(total(d))
-  best_t = jnp.where(fc < values[k], c, grid[k])
-  best_f = jnp.minimum(fc, values[k])
-  best_t, best_f = jnp.where(fd < best_f, d, best_t), jnp.minimum(fd, best_f)
-  start = (left, right, c, d, fc, fd, best_t, best_f)
+  near = lambda j: jnp.clip(j, 0, TIMING_GRID - 1)
+  triple = (grid[near(k - 1)], grid[k], grid[near(k + 1)], values[k], slopes[k], gaps[k])
+  # A dip inside a grid cell, which the grid's values miss where both of the cell's ends lie
+  # above the grid's least: each cell's cubic through F and F' at its ends, its interior
+  # minimum, and F at the cell's lowest one; lower than the grid's least, the cell is the
+  # bracket.
+  u, dip = _cell_minimum(grid, values, slopes)
+  c = jnp.argmin(dip)
+  fu, gu, gap_u = evaluate(u[c])
+  inside = (fu < values[k]) & jnp.isfinite(dip[c])
+  l, x, r, fx, gx, gap = [jnp.where(inside, y, z) for y, z in zip(
+      (grid[c], u[c], grid[c + 1], fu, gu, gap_u), triple)]
+  # A bracket (l, x, r), F(x) least of the three, so a local minimum in it; where F'(x) > 0
+  # there is one in (l, x), else in (x, r). Each step probes that side: the secant root of
+  # F' through x and w (the last other point) where it falls inside and at most half the
+  # step before last (Brent's rule), else the side's midpoint; the probe replaces x or an
+  # end, so the bracket keeps its property and the side halves at least every other step.
+  # It stops where the side is 2 tol wide, or where F(x) is within x's gap of 0 (F ≥ 0:
+  # x is then a least to the certificate's precision; F is flat there).
+  tol = jnp.maximum(max(TIMING_TOLERANCE, 16 * float(fin.eps)) * (hi - lo), 4 * fin.eps * hi)
+  side_of = lambda x, g, l, r: (jnp.where(g > 0, l, x), jnp.where(g > 0, x, r))
+  far = jnp.where(gx > 0, l, r)   # the secant's second point: the side's far end
+  g_far = jnp.where(inside, jnp.where(gx > 0, slopes[c], slopes[c + 1]),
+                    jnp.where(gx > 0, slopes[near(k - 1)], slopes[near(k + 1)]))
+  start = dict(l=l, r=r, x=x, fx=fx, gx=gx, gap=gap, w=far, gw=g_far, before=hi - lo,
+               last=hi - lo, count=jnp.zeros((), jnp.int32))
 
-  def body(_, state):
-    left, right, c, d, fc, fd, best_t, best_f = state
-    lower = fc <= fd          # the least lies in [left, d]
-    left, right = jnp.where(lower, left, c), jnp.where(lower, d, right)
-    probe = jnp.where(lower, right - _GOLDEN * (right - left), left + _GOLDEN * (right - left))
-    fp = sg(total(probe))
-    c, d = jnp.where(lower, probe, d), jnp.where(lower, c, probe)
-    fc, fd = jnp.where(lower, fp, fd), jnp.where(lower, fc, fp)
-    better = fp < best_f
-    return (left, right, c, d, fc, fd, jnp.where(better, probe, best_t),
-            jnp.where(better, fp, best_f))
+  def going(c):
+    s0, s1 = side_of(c["x"], c["gx"], c["l"], c["r"])
+    return (c["count"] < TIMING_ITERATIONS) & (s1 - s0 > 2 * tol) & (c["fx"] > c["gap"])
 
-  best_t = jax.lax.fori_loop(0, TIMING_ITERATIONS, body, start)[6]
-  plan = _solve_fixed(fixed._replace(swing_time=sg(best_t)), iterations, boundary)
-  return plan._replace(cost=with_timing(plan.cost, plan.swing_time))
+  def body(c):
+    x, gx = c["x"], c["gx"]
+    s0, s1 = side_of(x, gx, c["l"], c["r"])
+    den = gx - c["gw"]
+    secant = x - gx * (x - c["w"]) / jnp.where(den != 0, den, 1.0)
+    take = ((den != 0) & (secant > s0) & (secant < s1)
+            & (jnp.abs(secant - x) < 0.5 * c["before"]))
+    u = jnp.where(take, secant, 0.5 * (s0 + s1))
+    # At least `tol` from x, towards the side.
+    toward = jnp.where(gx > 0, -1.0, 1.0).astype(dtype)
+    u = jnp.where(jnp.abs(u - x) < tol, x + toward * tol, u)
+    fu, gu, gap = evaluate(u)
+    better = fu <= c["fx"]
+    left_of = u < x
+    l = jnp.where(better, jnp.where(left_of, c["l"], x), jnp.where(left_of, u, c["l"]))
+    r = jnp.where(better, jnp.where(left_of, x, c["r"]), jnp.where(left_of, c["r"], u))
+    return dict(l=l, r=r, x=jnp.where(better, u, x), fx=jnp.where(better, fu, c["fx"]),
+                gx=jnp.where(better, gu, gx), gap=jnp.where(better, gap, c["gap"]),
+                w=jnp.where(better, x, u),
+                gw=jnp.where(better, gx, gu),
+                before=jnp.where(take, c["last"], s1 - s0), last=jnp.abs(u - x),
+                count=c["count"] + 1)
+
+  best = jax.lax.while_loop(going, body, start)["x"]
+  plan = _solve_fixed(fixed._replace(swing_time=best), iterations, boundary)
+  timing = problem.timing_weight * (tau(plan.swing_time) - tau(problem.swing_time)) ** 2
+  cost = jnp.minimum(plan.cost + jnp.where(weight > 0, timing, 0.0), fin.max)
+  return plan._replace(cost=cost)
 
 
 def _solve_fixed(problem: StepProblem, iterations, boundary) -> StepPlan:
