@@ -544,7 +544,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
         scen = rollout.shard(_scenarios(config, {k: v[index] for k, v in flat.items()}),
                              devices)
         outcome, _ = rollout.rollout(plant, params, scen, config.horizon,
-                                     max_steps=config.max_steps, replan=config.replan)
+                                     max_steps=config.max_steps, replan=config.replan,
+                                     adapt_timing=config.adapt_timing)
         parts[c] = {k: np.asarray(v)[:hi - lo] for k, v in outcome._asdict().items()}
         _atomic_save(_chunk_path(chunk_dir, c), **parts[c])
         ran += 1

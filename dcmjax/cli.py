@@ -35,7 +35,8 @@ def _capture(args):
                "magnitude": args.magnitude, "push_unit": args.push_unit, "offset": args.offset,
                "duration": args.duration,
                "onset": args.onset, "horizon": args.horizon, "dt": args.dt,
-               "max_steps": args.max_steps, "chunk": args.chunk, "backend": args.backend}
+               "max_steps": args.max_steps, "chunk": args.chunk, "backend": args.backend,
+               "adapt_timing": args.adapt_timing}
   config = inputs.load_config(capture.CaptureConfig, args.config, overrides)
   other = {"push": ("--offset",), "dcm": ("--magnitude", "--push-unit", "--duration", "--onset")}
   for flag in other.get(config.space, ()):
@@ -126,6 +127,9 @@ def build_parser():
   p.add_argument("--horizon", type=number, help="rollout length, s (default 5)")
   p.add_argument("--dt", type=number, help="control period, s (default 0.005)")
   p.add_argument("--max-steps", type=int, help="steps a rollout may take (default 2)")
+  p.add_argument("--adapt-timing", action="store_const", const=True,
+                 help="replan during each swing with the swing time left a variable too, so "
+                 "a swing may shorten (config keys adapt_timing, timing_weight, swing_left_min)")
   p.add_argument("--chunk", type=int, help="scenarios per chunk (default: from memory)")
   p.add_argument("--backend", choices=("jax", "warp"),
                  help="the humanoid's physics: jax (MJX-JAX) or warp (MJX-Warp, needs "

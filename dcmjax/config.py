@@ -68,6 +68,12 @@ class ControllerConfig:
                                 #   paper's); `controller.begin_step`
   replan: bool | None = None  # re-solve the footstep during the swing; None: the plant's
                               #   default (on for the humanoid, off for the reduced-order model)
+  adapt_timing: bool = False  # replan, and let the swing shorten (ours;
+                              #   `controller.replan_step`); needs replan true or null
+  timing_weight: float = _plain(_DEFAULTS.timing_weight)  # Eq. 12 cost units: W of a swing
+                              #   moved from its lift-off plan, W (e^{ωT} − e^{ωT₀})²
+  swing_left_min: float = _plain(_DEFAULTS.swing_left_min)  # s, the shortest swing left a
+                              #   timing re-solve may set
 
   # (not a field) keys beyond the defaults' that `inputs.load_config` takes, by dotted name,
   # with their forms: the DOB's deadband smoothing (N; a tuned gains.json's), one value or
@@ -130,7 +136,8 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
         swing_times=f(times), swing_speed=f(swing_speed(config)),
         preview=f(config.preview), plan_margin=f(config.plan_margin),
         replan_until=f(config.replan_until),
-        capture_first=f(float(config.step_choice == "capture")))
+        capture_first=f(float(config.step_choice == "capture")),
+        timing_weight=f(config.timing_weight), swing_left_min=f(config.swing_left_min))
   except (TypeError, ValueError) as e:
     raise ValueError(f"controller config: not numbers ({e})") from None
   reference = dict(_paths(controller.default_params()))
@@ -145,6 +152,10 @@ def to_params(config: ControllerConfig) -> controller.ControllerParams:
     raise ValueError(f"max_steps: expected an integer ≥ 1, got {config.max_steps!r}")
   if config.replan is not None and not isinstance(config.replan, bool):
     raise ValueError(f"replan: expected true, false or null, got {config.replan!r}")
+  if not isinstance(config.adapt_timing, bool):
+    raise ValueError(f"adapt_timing: expected true or false, got {config.adapt_timing!r}")
+  from dcmjax import rollout
+  rollout.check_replan(config.replan, config.adapt_timing)
   return params
 
 

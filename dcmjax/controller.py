@@ -68,6 +68,12 @@ class ControllerParams(NamedTuple):
                              #   at heel strike the new stance can hold is taken before one
                              #   that is cheaper (ours, the default); 0: the cheaper, as the
                              #   paper (`begin_step`)
+  timing_weight: jax.Array   # () W: with timing adaptation on (a loop option), the cost of a
+                             #   swing moved from the one planned at lift-off, W (e^{ωT} −
+                             #   e^{ωT₀})², in the Eq. 12 cost's units (ours; `replan_step`)
+  swing_left_min: jax.Array  # () s: with timing adaptation on, the shortest swing left a
+                             #   re-solve may set, the time a swing foot takes to come down
+                             #   (ours; `replan_step`)
 
 
 def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
@@ -81,7 +87,8 @@ def default_params(dtype=jnp.float32, **overrides) -> ControllerParams:
       step_min=f([-0.5, 0.12]), step_max=f([0.7, 0.6]), trigger_margin=f(0.015),
       timing=trajectory.StepTiming(f(0.5), f(0.5), f(1.0)), swing_times=f([0.3, 0.4, 0.5]),
       swing_speed=f(2.0), preview=f(0.0),
-      plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0))
+      plan_margin=f(0.005), replan_until=f(0.25), capture_first=f(1.0),
+      timing_weight=f(0.001), swing_left_min=f(0.15))
   return params._replace(**{k: f(v) for k, v in overrides.items()})
 
 
@@ -110,7 +117,7 @@ def check_params(params: ControllerParams):
     raise ValueError(f"swing_times: expected ascending times in (0, swing], got {times}")
   if np.asarray(params.trigger_margin) < 0:
     raise ValueError("trigger_margin: must be ≥ 0")
-  for name in ("preview", "plan_margin", "replan_until"):
+  for name in ("preview", "plan_margin", "replan_until", "timing_weight", "swing_left_min"):
     if np.asarray(getattr(params, name)) < 0:
       raise ValueError(f"{name}: must be ≥ 0")
   if np.asarray(params.capture_first) not in (0.0, 1.0):
@@ -122,7 +129,9 @@ class ControllerState(NamedTuple):
   stepping: jax.Array   # () bool: following a step trajectory
   stance: jax.Array     # () int32, the current step's stance foot
   start: jax.Array      # () s, the current step's start (lift-off)
-  swing: jax.Array      # () s, its swing time (one of `swing_times`)
+  swing: jax.Array      # () s, its swing time (one of `swing_times`; with timing adaptation,
+                        #   as re-solved during the swing)
+  planned: jax.Array    # () s, its swing time as planned at lift-off
   traj: trajectory.Trajectory
   footstep: jax.Array   # (2,) the current step's landing point, m
   steps: jax.Array      # () int32, steps started
@@ -155,7 +164,7 @@ def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, sta
   no = jnp.asarray(False)
   return ControllerState(
       tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype),
-      params.timing.swing, traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
+      params.timing.swing, params.timing.swing, traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
       jnp.asarray(step_now), jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
       obs.feet[1 - stance], jnp.full((max_steps,), -1, jnp.int32),
       jnp.zeros((max_steps, 2), dtype), jnp.zeros((max_steps,), dtype),
@@ -313,6 +322,7 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
   return state._replace(
       stepping=state.stepping | start, stance=pick(stance, state.stance),
       start=pick(obs.t, state.start), swing=pick(swing, state.swing),
+      planned=pick(swing, state.planned),
       traj=pick(traj, state.traj), lift_pos=pick(lift_pos[chosen], state.lift_pos),
       footstep=pick(plan.footstep, state.footstep), steps=state.steps + start.astype(jnp.int32),
       pending=jnp.asarray(False), forced=jnp.asarray(-1, jnp.int32),
@@ -324,14 +334,17 @@ def begin_step(robot: Robot, params: ControllerParams, state: ControllerState,
       step_time=jnp.where(log, obs.t + swing, state.step_time))
 
 
-def needs_replan(params: ControllerParams, state: ControllerState, obs: Observation):
-  """() bool: a swing with more than `replan_until` of it left."""
+def needs_replan(params: ControllerParams, state: ControllerState, obs: Observation,
+                 adapt_timing: bool = False):
+  """() bool: a swing with more than `replan_until` of it left (with `adapt_timing`,
+  static: more than `swing_left_min`)."""
   left = state.swing - (obs.t - state.start)
-  return state.stepping & (left > params.replan_until) & (obs.t > state.start)
+  until = params.swing_left_min if adapt_timing else params.replan_until
+  return state.stepping & (left > until) & (obs.t > state.start)
 
 
 def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
-           obs: Observation) -> ControllerState:
+                obs: Observation, adapt_timing: bool = False) -> ControllerState:
   """Mid-swing step adjustment (ours; the paper plans once, at lift-off).
 
   Re-solves the current stance foot's QP from the DCM now over the swing
@@ -339,6 +352,15 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
   plan; heel strike keeps its time. A push that lasts into the swing, which
   the plan at lift-off could not know of, then moves the footstep with it.
   Only called where `needs_replan`; an unconverged plan changes nothing.
+
+  With `adapt_timing` (static) the swing may also shorten: a second QP takes
+  the swing time left as a variable (`step.solve`), from the shortest the swing
+  foot can meet to what is left, at the cost `timing_weight`·(e^{ωT} − e^{ωT₀})²,
+  T₀ the time left of the swing planned at lift-off. The shortest is the
+  longer of `swing_left_min` and what the shortest of `swing_times` leaves, and
+  its footstep is one the swing foot reaches in it (`reach_bounds` over the
+  shortened swing). Of the two plans the one of lower cost is taken, so a swing
+  that need not shorten keeps the whole reach; heel strike moves with the plan.
 
   Late in the swing the QP no longer steers the DCM: with a = e^{ωT} < 2
   (T < ln 2/ω ≈ 0.21 s on THOR) a CoP moved towards the DCM lowers the Eq. 12
@@ -349,19 +371,35 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
   left = state.swing - elapsed
   problem = jax.tree.map(lambda x: x[state.stance], problems(robot, params, state, obs))
   # The reach of the whole swing from lift-off: the box the plan at lift-off met.
-  problem, _ = reach_bounds(problem._replace(swing_time=left), state.lift_pos,
-                            params.swing_speed, state.swing)
-  plan = step.solve(problem)
+  fixed, _ = reach_bounds(problem._replace(swing_time=left), state.lift_pos,
+                          params.swing_speed, state.swing)
+  plan = step.solve(fixed)
+  if adapt_timing:
+    shortest = jnp.minimum(params.swing_left_min, left)
+    timed, reachable = reach_bounds(
+        problem._replace(swing_time=state.planned - elapsed, swing_time_min=shortest,
+                         swing_time_max=left,
+                         timing_weight=params.timing_weight),
+        state.lift_pos, params.swing_speed, elapsed + shortest)
+    quick = step.solve(timed)
+    # The fixed plan's cost with the timing term at T = left, to compare with the other's.
+    a = lambda t: jnp.exp(problem.omega * t)
+    held = plan.cost + params.timing_weight * (a(left) - a(timed.swing_time)) ** 2
+    take = quick.converged & reachable & ((quick.cost < held) | ~plan.converged)
+    plan = jax.tree.map(lambda x, y: jnp.where(take, x, y), quick, plan)
   omega, _ = observed_omega(obs)
   xi = dcm.dcm(obs.com, obs.com_vel, omega)
   traj = trajectory.plan_trajectory(plan, xi, obs.com, omega, obs.feet[state.stance],
-                                    robot.height, params.timing._replace(swing=left))
+                                    robot.height, params.timing._replace(swing=plan.swing_time))
   traj = traj._replace(start=traj.start + elapsed)
   ok = plan.converged
+  swing = elapsed + plan.swing_time
   log = (jnp.arange(state.step_foot.shape[0]) == state.steps - 1) & ok
   pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
   return state._replace(traj=pick(traj, state.traj), footstep=pick(plan.footstep, state.footstep),
-                        step_pos=jnp.where(log[:, None], plan.footstep, state.step_pos))
+                        swing=pick(swing, state.swing),
+                        step_pos=jnp.where(log[:, None], plan.footstep, state.step_pos),
+                        step_time=jnp.where(log, state.start + swing, state.step_time))
 
 
 def finish(robot: Robot, params: ControllerParams, state: ControllerState,

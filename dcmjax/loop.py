@@ -1,6 +1,6 @@
 """The closed loop, one control step at a time: controller, plant and monitor.
 
-`step(plant, params, state, dispatch, replan, limits)` is the one step of
+`step(plant, params, state, dispatch, replan, limits, adapt_timing)` is the one step of
 the closed loop, on a batch of robots (leading axis B) that share the plant
 and the controller's parameters. `dcmjax.rollout` scans it over a horizon,
 `rollout.ClosedLoop` runs it for one robot, and the tuning loss reads its
@@ -8,7 +8,8 @@ and the controller's parameters. `dcmjax.rollout` scans it over a horizon,
 
   1. `controller.needs_step` for every robot; `controller.begin_step` (the
      step QPs) where a step starts, by `dispatch`; with `replan`,
-     `controller.replan_step` likewise during a swing;
+     `controller.replan_step` likewise during a swing (with `adapt_timing`,
+     the swing time left a variable too);
   2. `controller.finish`: the PI law with the DOB, the command;
   3. the plant's step; its realised momentum rate becomes the DOB's l̇_a
      (`controller.feedback`);
@@ -35,6 +36,7 @@ Outcome (`Outcome`), per robot:
     (not_at_rest).
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -193,8 +195,9 @@ def init(plant, params: controller.ControllerParams, keys, scenarios: Scenario,
 
 
 def step(plant, params: controller.ControllerParams, state: LoopState, dispatch,
-         replan: bool, limits: Limits = Limits()):
-  """One control step of the batch (the module docstring); returns (LoopState, Record)."""
+         replan: bool, limits: Limits = Limits(), adapt_timing: bool = False):
+  """One control step of the batch (the module docstring); returns (LoopState, Record).
+  `adapt_timing` (static): replan, and the swing may shorten (`controller.replan_step`)."""
   robot = plant.robot
   over = lambda fn, *axes: jax.vmap(fn, (None, None) + axes)
   plant_state, ctrl, mon = state
@@ -203,9 +206,11 @@ def step(plant, params: controller.ControllerParams, state: LoopState, dispatch,
   request = over(controller.needs_step, 0, 0)(robot, params, ctrl, obs) & ~mon.fell
   begin = lambda c, o: over(controller.begin_step, 0, 0)(robot, params, c, o)
   started = dispatch(request, begin, ctrl, obs)
-  if replan:
-    request = jax.vmap(controller.needs_replan, (None, 0, 0))(params, started, obs) & ~mon.fell
-    adjust = lambda c, o: over(controller.replan_step, 0, 0)(robot, params, c, o)
+  if replan or adapt_timing:
+    needs_replan = functools.partial(controller.needs_replan, adapt_timing=adapt_timing)
+    request = jax.vmap(needs_replan, (None, 0, 0))(params, started, obs) & ~mon.fell
+    replan_step = functools.partial(controller.replan_step, adapt_timing=adapt_timing)
+    adjust = lambda c, o: over(replan_step, 0, 0)(robot, params, c, o)
     started = dispatch(request, adjust, started, obs)
   new_ctrl, command = over(controller.finish, 0, 0)(robot, params, started, obs)
   new_plant = jax.vmap(plant.step)(plant_state, command)

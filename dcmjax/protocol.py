@@ -170,7 +170,8 @@ def run(config: ProtocolConfig, out_dir: str | None = None) -> dict:
   t = trials(config)
   with t.plant.scope():
     outcome, _ = rollout.rollout(t.plant, t.params, t.scenarios, float(config.horizon),
-                                 max_steps=config.max_steps, replan=config.replan)
+                                 max_steps=config.max_steps, replan=config.replan,
+                                 adapt_timing=config.adapt_timing)
   recovered = np.asarray(outcome.recovered).reshape(len(t.names), config.trials)
   reasons = np.asarray(outcome.reason).reshape(len(t.names), config.trials)
   directions = {}

@@ -81,12 +81,14 @@ def default_group(batch: int) -> int:
   return max(8, batch // 16)
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record", "replan"))
-def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record, replan):
+@functools.partial(jax.jit, static_argnames=("steps", "max_steps", "group", "record", "replan",
+                                             "adapt_timing"))
+def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record, replan,
+             adapt_timing):
   dispatch = loop.gathered(group)
 
   def body(state, _):
-    state, row = loop.step(plant, params, state, dispatch, replan, limits)
+    state, row = loop.step(plant, params, state, dispatch, replan, limits, adapt_timing)
     return state, row if record else None
 
   state = loop.init(plant, params, keys, scenarios, max_steps)
@@ -98,7 +100,8 @@ def _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, re
 
 def rollout(plant, params: controller.ControllerParams, scenarios: Scenario,
             horizon: float, keys=None, limits: Limits = Limits(), max_steps: int = 2,
-            group: int | None = None, record: bool = False, replan: bool | None = None):
+            group: int | None = None, record: bool = False, replan: bool | None = None,
+            adapt_timing: bool = False):
   """Runs a batch of closed-loop rollouts for `horizon` seconds.
 
   Args:
@@ -112,6 +115,8 @@ def rollout(plant, params: controller.ControllerParams, scenarios: Scenario,
     record: static; also return a `Record` with a (B, steps) leading shape.
     replan: static; re-solve the footstep during each swing
       (`controller.replan_step`); None: the plant's default (`plant.replan`).
+    adapt_timing: static; replanning may also shorten the swing (`controller.replan_step`);
+      it replans, so `replan` must not be False.
 
   Returns:
     (Outcome with leading axis B, Record or None).
@@ -137,20 +142,30 @@ def rollout(plant, params: controller.ControllerParams, scenarios: Scenario,
     keys = jax.vmap(jax.random.key)(jnp.arange(batch))
   group = default_group(batch) if group is None else int(group)
   group = min(group, batch)
-  replan = plant.replan if replan is None else bool(replan)
+  replan = check_replan(replan, adapt_timing, plant.replan)
   return _rollout(plant, params, scenarios, keys, limits, steps, max_steps, group, record,
-                  replan)
+                  replan, bool(adapt_timing))
+
+
+def check_replan(replan, adapt_timing, default: bool = False) -> bool:
+  """Whether the loop replans: `replan`, `default` (the plant's) where None, on with
+  `adapt_timing`; ValueError for `adapt_timing` with `replan` False."""
+  if adapt_timing and replan is False:
+    raise ValueError("adapt_timing: shortens the swing by replanning; it needs replan true "
+                     "or null, got false")
+  return bool(adapt_timing) or (default if replan is None else bool(replan))
 
 
 class ClosedLoop(NamedTuple):
   """Plant + controller as one environment for one robot: `reset(key, scenario)`,
   `step(state)`, `outcome(state)`; pure and vmappable. `replan` None: the plant's
-  default."""
+  default; `adapt_timing` as for `rollout`."""
   plant: object
   params: controller.ControllerParams
   limits: Limits = Limits()
   max_steps: int = 2
   replan: bool | None = None
+  adapt_timing: bool = False
 
   def reset(self, key, scenario: Scenario) -> loop.LoopState:
     one = lambda x: jnp.asarray(x)[None]
@@ -159,9 +174,10 @@ class ClosedLoop(NamedTuple):
     return jax.tree.map(lambda x: x[0], state)
 
   def step(self, state: loop.LoopState) -> loop.LoopState:
-    replan = self.plant.replan if self.replan is None else self.replan
+    replan = check_replan(self.replan, self.adapt_timing, self.plant.replan)
     batch = jax.tree.map(lambda x: x[None], state)
-    batch, _ = loop.step(self.plant, self.params, batch, loop.masked, replan, self.limits)
+    batch, _ = loop.step(self.plant, self.params, batch, loop.masked, replan, self.limits,
+                         self.adapt_timing)
     return jax.tree.map(lambda x: x[0], batch)
 
   def outcome(self, state: loop.LoopState) -> Outcome:

@@ -153,7 +153,7 @@ def simulate(config: SimulateConfig, built=None):
   keys = jax.random.key(int(config.seed))[None]
   outcome, rec = rollout.rollout(plant, params, batched, float(config.horizon), keys=keys,
                                  max_steps=int(config.max_steps), record=True,
-                                 replan=config.replan)
+                                 replan=config.replan, adapt_timing=config.adapt_timing)
   outcome = {k: np.asarray(v)[0] for k, v in outcome._asdict().items()}
   series = {k: np.asarray(v)[0] for k, v in rec._asdict().items()}
   return outcome, series

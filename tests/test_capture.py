@@ -262,6 +262,9 @@ def test_gains_file_sets_the_config_keys(tmp_path):
     ({"swing_min": 0.0}, "swing_min"),
     ({"swing_speed": 0}, "swing_speed: expected one speed > 0 m/s"),
     ({"swing_speed": "fast"}, "swing_speed: expected null or a finite number"),
+    ({"adapt_timing": "yes"}, "adapt_timing: expected a boolean"),
+    ({"adapt_timing": True, "replan": False}, "adapt_timing: shortens the swing by replanning"),
+    ({"timing_weight": -1.0}, "timing_weight: must be ≥ 0"),
 ])
 def test_capture_config_errors_name_the_key(config, message, tmp_path, capsys):
   path = tmp_path / "c.json"

@@ -542,6 +542,35 @@ def test_reach_bounds_are_the_step_box_cut_to_the_swing_foot():
   assert 50 < met < n - 50, met
 
 
+def test_timing_adaptation_shortens_swings_the_foot_can_make_and_recovers_more():
+  """With `adapt_timing` a swing may shorten during the swing (`controller.replan_step`):
+  every swing lasts at least `swing_left_min` past its first control step and at most
+  the longest of `swing_times`; its footstep lies where the swing foot gets from lift-off
+  at `swing_speed` in that swing; some swings end sooner than any lift-off plan would
+  (the shortest of `swing_times`); and it recovers every push that replanning the
+  footstep alone recovers, and more: 250 N sideways, beyond one 0.3 s step's reach."""
+  directions = np.radians([90.0, -90.0, 0.0, 180.0, 45.0, -45.0, 135.0, -135.0])
+  magnitudes = np.repeat([250.0, 300.0], directions.size)
+  scen = pushes(magnitudes, np.tile(directions, 2))
+  fixed, _ = rollout.rollout(PLANT, PARAMS, scen, 3.0, replan=True)
+  adapted, _ = rollout.rollout(PLANT, PARAMS, scen, 3.0, adapt_timing=True)
+  before, after = np.asarray(fixed.recovered), np.asarray(adapted.recovered)
+  assert np.all(after >= before) and after.sum() > before.sum(), (before, after)
+  assert after[0] and after[1] and not before[0] and not before[1]   # 250 N sideways
+  taken = np.asarray(adapted.step_foot) >= 0
+  swing = np.asarray(adapted.step_time - adapted.step_lift)[taken]
+  dt = float(PLANT.robot.dt)
+  assert np.all(swing >= float(PARAMS.swing_left_min) + dt - 1e-5), swing.min()
+  assert np.all(swing <= float(PARAMS.swing_times[-1]) + 1e-5)
+  assert np.any(swing < float(PARAMS.swing_times[0]) - dt)
+  # The first step's swing foot lifts off where the scenario put it.
+  first = np.asarray(adapted.step_foot[:, 0])
+  lift = np.asarray(scen.feet)[np.arange(first.size), np.maximum(first, 0)]
+  reach = float(PARAMS.swing_speed) * np.asarray(adapted.step_time - adapted.step_lift)[:, 0]
+  moved = np.abs(np.asarray(adapted.step_pos[:, 0]) - lift)[first >= 0]
+  assert np.all(moved <= reach[first >= 0, None] + 1e-4)
+
+
 def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
   scen = pushes([0.0, 900.0], [0.0, 1.0], duration=0.5)
   scen = scen._replace(com_vel=scen.com_vel.at[0].set(jnp.nan))
@@ -582,6 +611,11 @@ def test_bad_rollout_input():
   for speed in (0.0, -1.0, float("nan"), [1.0, 2.0]):
     with pytest.raises(ValueError, match="swing_speed: expected one speed > 0"):
       controller.check_params(PARAMS._replace(swing_speed=jnp.array(speed)))
+  for name in ("timing_weight", "swing_left_min"):
+    with pytest.raises(ValueError, match=f"{name}: must be ≥ 0"):
+      controller.check_params(PARAMS._replace(**{name: jnp.float32(-0.1)}))
+  with pytest.raises(ValueError, match="adapt_timing: shortens the swing by replanning"):
+    rollout.rollout(PLANT, PARAMS, pushes([1.0], [0.0]), 1.0, replan=False, adapt_timing=True)
   with pytest.raises(ValueError, match="foot"):
     envs.make("lip", foot=((0.0, 0.0), (0.1, 0.0), (0.2, 0.0)))
   with pytest.raises(ValueError, match="mass"):
