@@ -674,11 +674,17 @@ def compare(paths, out: str):
         for k, v in axes.items()):
       raise ValueError(f"{path}: not over the same grid as {paths[0]} (space, directions, "
                        "magnitudes or offsets, durations, onsets)")
+  # Each title names the map's plant and the controller keys whose values differ between
+  # the maps (a plant's keys follow its model).
+  keys = [dataclasses.asdict(config) for _, config in maps]
+  differ = [k for k in keys[0] if k not in ("model", "chunk", "backend", *PLANT_KEYS)
+            and any(str(d[k]) != str(keys[0][k]) for d in keys)]
   fig = plt.figure(figsize=(6.5 * len(maps), 6))
   for i, (result, config) in enumerate(maps):
     share = 100 * float(np.mean(result["recovered"]))
+    name = ", ".join([config.model] + [f"{k} {keys[i][k]}" for k in differ[:3]])
     _draw(fig, fig.add_subplot(1, len(maps), i + 1, projection="polar"), result, config,
-          f"{config.model}: {share:.0f}% recovered")
+          f"{name}: {share:.0f}% recovered")
   fig.suptitle(f"capture maps over the same pushes ({config0.space} space)")
   fig.savefig(out, dpi=110, bbox_inches="tight")
   plt.close(fig)

@@ -16,7 +16,7 @@ only where they are needed (`dcmjax.loop.step` calls them):
       swing foot can reach it; a converged plan and its DCM trajectory
       (Sec. IV-C);
   `needs_replan`, `replan_step`: with replanning on, the footstep re-solved
-      during a swing;
+      during a swing (with timing adaptation on, the swing time left too);
   `finish`: track the reference with the DOB-augmented PI law (Eq. 5–9);
   `feedback`: the momentum rate the plant realised, the DOB's l̇_a.
 

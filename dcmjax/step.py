@@ -800,12 +800,13 @@ def solve(problem: StepProblem, iterations: int = 10, boundary: str = "walk") ->
 
   With the swing time a variable (`StepProblem.swing_time_min` given) the cost
   F(T) = J*(T) + W (e^{ωT} − e^{ωT₀})², J*(T) the optimum at swing time T, is
-  minimised over [swing_time_min, swing_time_max]: F at `TIMING_GRID` evenly spaced
-  times (each an exact solve, with at least `TIMING_LINE_SEARCH` line-search
-  iterations), then `TIMING_ITERATIONS` golden-section steps on the interval around
-  the least, the plan that of the least F met. J*(T) need not be
-  convex in T (nor in e^{ωT}: Eq. 10 couples it with r_cmp,0), hence the grid. The
-  certificate is the plan's at its swing time; derivatives hold the chosen T fixed.
+  minimised over [swing_time_min, swing_time_max]: F and dF/dT (the envelope theorem's)
+  at `TIMING_GRID` evenly spaced times (each an exact solve, with at least
+  `TIMING_LINE_SEARCH` line-search iterations), then at most `TIMING_ITERATIONS` steps of
+  a safeguarded secant search on dF/dT in a bracket about the least (`_solve_timing`),
+  the plan that of the least F met. J*(T) need not be convex in T (nor in e^{ωT}: Eq. 10
+  couples it with r_cmp,0), hence the grid. The certificate is the plan's at its swing
+  time; derivatives hold the chosen T fixed.
   """
   if problem.swing_time_min is None:
     return _solve_fixed(problem, iterations, boundary)

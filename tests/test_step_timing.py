@@ -125,7 +125,7 @@ def test_a_window_of_one_time_is_the_fixed_problem():
 
 
 def test_a_heavy_weight_keeps_the_nominal_swing_time():
-  """W large: T = T₀ (inside the window) to the golden section's resolution."""
+  """W large: T = T₀ (inside the window) to the search's resolution."""
   rng = np.random.default_rng(5)
   problems = [dict(random_timing_problem(rng, 6), timing_weight=1e8) for _ in range(50)]
   plan = jax.jit(jax.vmap(step.solve))(_stack(problems, jnp.float64))
@@ -143,12 +143,17 @@ def test_gradients_hold_the_chosen_swing_time():
   at_t = one._replace(swing_time=plan.swing_time, swing_time_min=None, swing_time_max=None,
                       timing_weight=None)
   f = lambda q, xi0: step.solve(q._replace(xi0=xi0)).footstep[0]
-  g_timing = jax.grad(lambda x: f(one, x))(one.xi0)
-  g_fixed = jax.grad(lambda x: f(at_t, x))(one.xi0)
-  np.testing.assert_allclose(g_timing, g_fixed, rtol=1e-10, atol=1e-12)
+  g_timing = jax.jit(jax.grad(lambda x: f(one, x)))(one.xi0)
   h = 1e-6
-  central = [(f(at_t, one.xi0.at[k].add(h)) - f(at_t, one.xi0.at[k].add(-h))) / (2 * h)
-             for k in range(2)]
+  shifts = jnp.concatenate([jnp.eye(2), -jnp.eye(2)]) * h
+
+  @jax.jit
+  def fixed(x):  # the fixed-T solve's gradient and its values at x ± h along each axis
+    return jax.grad(lambda y: f(at_t, y))(x), jax.vmap(lambda d: f(at_t, x + d))(shifts)
+
+  g_fixed, values = fixed(one.xi0)
+  np.testing.assert_allclose(g_timing, g_fixed, rtol=1e-10, atol=1e-12)
+  central = (values[:2] - values[2:]) / (2 * h)
   np.testing.assert_allclose(g_fixed, central, rtol=1e-5, atol=1e-7)
 
 
