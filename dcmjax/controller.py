@@ -164,7 +164,8 @@ def init(robot: Robot, params: ControllerParams, obs: Observation, step_now, sta
   no = jnp.asarray(False)
   return ControllerState(
       tracking.init_tracker(dtype), no, jnp.asarray(0, jnp.int32), jnp.zeros((), dtype),
-      params.timing.swing, params.timing.swing, traj, jnp.zeros(2, dtype), jnp.asarray(0, jnp.int32),
+      params.timing.swing, params.timing.swing, traj, jnp.zeros(2, dtype),
+      jnp.asarray(0, jnp.int32),
       jnp.asarray(step_now), jnp.where(step_now, stance, -1).astype(jnp.int32), no, no,
       obs.feet[1 - stance], jnp.full((max_steps,), -1, jnp.int32),
       jnp.zeros((max_steps, 2), dtype), jnp.zeros((max_steps,), dtype),
@@ -356,16 +357,17 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
   With `adapt_timing` (static) the swing may also shorten: a second QP takes
   the swing time left as a variable (`step.solve`), from the shortest the swing
   foot can meet to what is left, at the cost `timing_weight`·(e^{ωT} − e^{ωT₀})²,
-  T₀ the time left of the swing planned at lift-off. The shortest is the
-  longer of `swing_left_min` and what the shortest of `swing_times` leaves, and
-  its footstep is one the swing foot reaches in it (`reach_bounds` over the
-  shortened swing). Of the two plans the one of lower cost is taken, so a swing
-  that need not shorten keeps the whole reach; heel strike moves with the plan.
+  T₀ the time left of the swing planned at lift-off. The shortest is
+  `swing_left_min`, and the footstep one the swing foot reaches in the swing so
+  shortened (`reach_bounds`). Of the two plans the one of lower cost is taken, so
+  a swing that need not shorten keeps the whole reach; heel strike moves with the
+  plan.
 
   Late in the swing the QP no longer steers the DCM: with a = e^{ωT} < 2
   (T < ln 2/ω ≈ 0.21 s on THOR) a CoP moved towards the DCM lowers the Eq. 12
   cost, since through the footstep rule it moves r_cmp,f more than ξ_f. So
-  `replan_until` (default 0.25 s) stops replanning before then.
+  `replan_until` (default 0.25 s) stops replanning before then; with `adapt_timing`
+  it goes on until `swing_left_min` is left, the timing still steering the DCM.
   """
   elapsed = obs.t - state.start
   left = state.swing - elapsed
@@ -378,8 +380,7 @@ def replan_step(robot: Robot, params: ControllerParams, state: ControllerState,
     shortest = jnp.minimum(params.swing_left_min, left)
     timed, reachable = reach_bounds(
         problem._replace(swing_time=state.planned - elapsed, swing_time_min=shortest,
-                         swing_time_max=left,
-                         timing_weight=params.timing_weight),
+                         swing_time_max=left, timing_weight=params.timing_weight),
         state.lift_pos, params.swing_speed, elapsed + shortest)
     quick = step.solve(timed)
     # The fixed plan's cost with the timing term at T = left, to compare with the other's.

@@ -308,9 +308,10 @@ def test_humanoid_map_has_the_same_outputs_and_agrees_with_the_experiments(tmp_p
   assert lip_result["recovered"][forward, 1]  # the point mass holds 140 N forward too
   assert cli.main(["compare", str(lip_map), str(out), "--out", str(tmp_path / "pair.png")]) == 0
   assert os.path.getsize(tmp_path / "pair.png") > 20_000
-  other = capture.run(dataclasses.replace(lip_config, directions=3), str(tmp_path / "o.npz"),
-                      progress=False)
-  assert other["recovered"].shape == (3, 3)
+  # Another grid of the same shape (the same compiled rollout).
+  other = capture.run(dataclasses.replace(lip_config, magnitude=(0.0, 300.0, 3)),
+                      str(tmp_path / "o.npz"), progress=False)
+  assert other["recovered"].shape == (4, 3)
   with pytest.raises(ValueError, match="same grid"):
     capture.compare([str(lip_map), str(tmp_path / "o.npz")], str(tmp_path / "bad.png"))
 

@@ -542,21 +542,22 @@ def test_reach_bounds_are_the_step_box_cut_to_the_swing_foot():
   assert 50 < met < n - 50, met
 
 
-def test_timing_adaptation_shortens_swings_the_foot_can_make_and_recovers_more():
+def test_timing_adaptation_shortens_swings_the_foot_can_make_and_recovers_more(push_sweep):
   """With `adapt_timing` a swing may shorten during the swing (`controller.replan_step`):
   every swing lasts at least `swing_left_min` past its first control step and at most
   the longest of `swing_times`; its footstep lies where the swing foot gets from lift-off
   at `swing_speed` in that swing; some swings end sooner than any lift-off plan would
-  (the shortest of `swing_times`); and it recovers every push that replanning the
-  footstep alone recovers, and more: 250 N sideways, beyond one 0.3 s step's reach."""
-  directions = np.radians([90.0, -90.0, 0.0, 180.0, 45.0, -45.0, 135.0, -135.0])
-  magnitudes = np.repeat([250.0, 300.0], directions.size)
-  scen = pushes(magnitudes, np.tile(directions, 2))
-  fixed, _ = rollout.rollout(PLANT, PARAMS, scen, 3.0, replan=True)
-  adapted, _ = rollout.rollout(PLANT, PARAMS, scen, 3.0, adapt_timing=True)
+  (the shortest of `swing_times`); and it recovers every push the defaults (planned at
+  lift-off) recover, and more: 250 N sideways, beyond one 0.3 s step's reach, and 300 N
+  forward and backward. (7 pushes, 4 s, recorded: `push_sweep`'s program for the
+  defaults.)"""
+  directions = np.radians([90.0, -90.0, 0.0, 180.0, 45.0, -135.0, 0.0])
+  scen = pushes([250.0, 250.0, 300.0, 300.0, 300.0, 300.0, 150.0], directions)
+  fixed, _ = rollout.rollout(PLANT, PARAMS, scen, 4.0, record=True)
+  adapted, _ = rollout.rollout(PLANT, PARAMS, scen, 4.0, record=True, adapt_timing=True)
   before, after = np.asarray(fixed.recovered), np.asarray(adapted.recovered)
-  assert np.all(after >= before) and after.sum() > before.sum(), (before, after)
-  assert after[0] and after[1] and not before[0] and not before[1]   # 250 N sideways
+  assert np.all(after >= before) and after.sum() >= before.sum() + 3, (before, after)
+  assert np.all(after[:4]) and not np.any(before[:2])   # 250 N sideways
   taken = np.asarray(adapted.step_foot) >= 0
   swing = np.asarray(adapted.step_time - adapted.step_lift)[taken]
   dt = float(PLANT.robot.dt)

@@ -12,6 +12,8 @@ from reference import (random_problem, random_timing_problem, solve_quadprog_tim
 
 N_PROBLEMS = 1000
 TIMING = ("swing_time_min", "swing_time_max", "timing_weight")
+# One program per dtype and batch shape: every test here solves N_PROBLEMS 6-corner problems.
+SOLVE = jax.jit(jax.vmap(step.solve))
 
 
 def _stack(problems, dtype):
@@ -27,8 +29,7 @@ def sweep():
   rng = np.random.default_rng(7)
   problems = [random_timing_problem(rng, 6) for _ in range(N_PROBLEMS)]
   refs = [solve_quadprog_timing(**p) for p in problems]
-  solve = jax.jit(jax.vmap(step.solve))
-  plans = {dtype: {k: np.asarray(v) for k, v in solve(_stack(problems, dtype))._asdict().items()}
+  plans = {dtype: {k: np.asarray(v) for k, v in SOLVE(_stack(problems, dtype))._asdict().items()}
            for dtype in (jnp.float64, jnp.float32)}
   return problems, refs, plans
 
@@ -111,11 +112,11 @@ def test_a_window_of_one_time_is_the_fixed_problem():
   """swing_time_min = swing_time_max = swing_time: today's plan, to rounding (XLA compiles
   the solve inside another program, where its exp may differ in the last bit)."""
   rng = np.random.default_rng(3)
-  problems = [random_problem(rng, n_corners=6) for _ in range(200)]
+  problems = [random_problem(rng, n_corners=6) for _ in range(N_PROBLEMS)]
   fixed = _stack(problems, jnp.float64)
   window = fixed._replace(swing_time_min=fixed.swing_time, swing_time_max=fixed.swing_time,
                           timing_weight=jnp.full(fixed.omega.shape, 3.0))
-  a, b = (jax.jit(jax.vmap(step.solve))(x) for x in (fixed, window))
+  a, b = (SOLVE(x) for x in (fixed, window))
   for name in step.StepPlan._fields:
     if name in ("converged", "swing_time"):
       np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
@@ -124,11 +125,10 @@ def test_a_window_of_one_time_is_the_fixed_problem():
                                  err_msg=name)
 
 
-def test_a_heavy_weight_keeps_the_nominal_swing_time():
+def test_a_heavy_weight_keeps_the_nominal_swing_time(sweep):
   """W large: T = T₀ (inside the window) to the search's resolution."""
-  rng = np.random.default_rng(5)
-  problems = [dict(random_timing_problem(rng, 6), timing_weight=1e8) for _ in range(50)]
-  plan = jax.jit(jax.vmap(step.solve))(_stack(problems, jnp.float64))
+  problems = [dict(p, timing_weight=1e8) for p in sweep[0]]
+  plan = SOLVE(_stack(problems, jnp.float64))
   nominal = np.array([p["swing_time"] for p in problems])
   np.testing.assert_allclose(plan.swing_time, nominal, atol=1e-5)
 
