@@ -35,9 +35,9 @@ HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
 
 # The files that compile the most, first, so that the workers finish together.
 HEAVY = ("test_humanoid_step.py", "test_humanoid_control.py", "test_tune_humanoid.py",
-         "test_capture.py", "test_tune.py", "test_humanoid_env.py", "test_sharding.py",
-         "test_stored_map.py",
-         "test_closed_loop.py", "test_simulate.py")
+         "test_capture.py", "test_tune.py", "test_step_timing.py", "test_closed_loop.py",
+         "test_humanoid_env.py", "test_sharding.py", "test_stored_map.py", "test_protocol.py",
+         "test_simulate.py")
 
 
 def pytest_collection_modifyitems(items):
