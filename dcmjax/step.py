@@ -876,22 +876,22 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   # minimum, and F at the cell's lowest one; lower than the grid's least, the cell is the
   # bracket.
   u, dip = _cell_minimum(grid, values, slopes)
-  c = jnp.argmin(dip)
-  fu, gu, gap_u = evaluate(u[c])
-  inside = (fu < values[k]) & jnp.isfinite(dip[c])
+  cell = jnp.argmin(dip)
+  fu, gu, gap_u = evaluate(u[cell])
+  inside = (fu < values[k]) & jnp.isfinite(dip[cell])
   l, x, r, fx, gx, gap = [jnp.where(inside, y, z) for y, z in zip(
-      (grid[c], u[c], grid[c + 1], fu, gu, gap_u), triple)]
+      (grid[cell], u[cell], grid[cell + 1], fu, gu, gap_u), triple)]
   # A bracket (l, x, r), F(x) least of the three, so a local minimum in it; where F'(x) > 0
   # there is one in (l, x), else in (x, r). Each step probes that side: the secant root of
   # F' through x and w (the last other point) where it falls inside and at most half the
   # step before last (Brent's rule), else the side's midpoint; the probe replaces x or an
-  # end, so the bracket keeps its property and the side halves at least every other step.
+  # end, so the bracket keeps its property, and the bisections halve the side.
   # It stops where the side is 2 tol wide, or where F(x) is within x's gap of 0 (F ≥ 0:
   # x is then a least to the certificate's precision; F is flat there).
   tol = jnp.maximum(max(TIMING_TOLERANCE, 16 * float(fin.eps)) * (hi - lo), 4 * fin.eps * hi)
   side_of = lambda x, g, l, r: (jnp.where(g > 0, l, x), jnp.where(g > 0, x, r))
   far = jnp.where(gx > 0, l, r)   # the secant's second point: the side's far end
-  g_far = jnp.where(inside, jnp.where(gx > 0, slopes[c], slopes[c + 1]),
+  g_far = jnp.where(inside, jnp.where(gx > 0, slopes[cell], slopes[cell + 1]),
                     jnp.where(gx > 0, slopes[near(k - 1)], slopes[near(k + 1)]))
   start = dict(l=l, r=r, x=x, fx=fx, gx=gx, gap=gap, w=far, gw=g_far, before=hi - lo,
                last=hi - lo, count=jnp.zeros((), jnp.int32))
@@ -918,8 +918,7 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
     r = jnp.where(better, jnp.where(left_of, x, c["r"]), jnp.where(left_of, c["r"], u))
     return dict(l=l, r=r, x=jnp.where(better, u, x), fx=jnp.where(better, fu, c["fx"]),
                 gx=jnp.where(better, gu, gx), gap=jnp.where(better, gap, c["gap"]),
-                w=jnp.where(better, x, u),
-                gw=jnp.where(better, gx, gu),
+                w=jnp.where(better, x, u), gw=jnp.where(better, gx, gu),
                 before=jnp.where(take, c["last"], s1 - s0), last=jnp.abs(u - x),
                 count=c["count"] + 1)
 
