@@ -854,16 +854,18 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   weight = jax.lax.stop_gradient(problem.timing_weight)
   nominal = tau(p.swing_time)
 
+  def total(cost, a, w, a0):  # F = J + W (a − a0)², a zero weight no cost, kept finite
+    return jnp.minimum(cost + jnp.where(w > 0, w * (a - a0) ** 2, 0.0), fin.max)
+
   def evaluate(t):
     """F(T) = J*(T) + W (e^{ωT} − e^{ωT₀})² and dF/dT, the envelope's: J*'s derivative in
     a = e^{ωT} is ∂J/∂a at the plan, Σ 2C r3 (ξ0 − r_cmp,0), r3 = ξ_f − r_cmp,f."""
     plan = _solve_fixed(p._replace(swing_time=t), iterations, boundary)
     a = tau(t)
-    timing = jnp.where(weight > 0, weight * (a - nominal) ** 2, 0.0)
     slope = jnp.sum(2 * p.C * (plan.xi_f - plan.cmpf) * (p.xi0 - plan.cmp0))
     slope = slope + jnp.where(weight > 0, 2 * weight * (a - nominal), 0.0)
-    f = jnp.minimum(plan.cost + timing, fin.max)
-    return f, jnp.nan_to_num(slope * p.omega * a), plan.gap
+    return (total(plan.cost, a, weight, nominal), jnp.nan_to_num(slope * p.omega * a),
+            plan.gap)
 
   lo, hi = jax.lax.stop_gradient((problem.swing_time_min, problem.swing_time_max))
   grid = lo + (hi - lo) * jnp.linspace(0.0, 1.0, TIMING_GRID, dtype=dtype)
@@ -924,9 +926,8 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
 
   best = jax.lax.while_loop(going, body, start)["x"]
   plan = _solve_fixed(fixed._replace(swing_time=best), iterations, boundary)
-  timing = problem.timing_weight * (tau(plan.swing_time) - tau(problem.swing_time)) ** 2
-  cost = jnp.minimum(plan.cost + jnp.where(weight > 0, timing, 0.0), fin.max)
-  return plan._replace(cost=cost)
+  return plan._replace(cost=total(plan.cost, tau(plan.swing_time), problem.timing_weight,
+                                   tau(problem.swing_time)))
 
 
 def _solve_fixed(problem: StepProblem, iterations, boundary) -> StepPlan:
