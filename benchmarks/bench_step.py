@@ -7,6 +7,10 @@ imports, qpax vmapped over the same problems in quadprog's variables. Every
 solver's plan is checked against the float64 quadprog reference on the first
 `--ref` problems. Prints one markdown table.
 
+On a CPU under dcmjax's classic kernel generator (`dcmjax.cpu`), the batches are also
+timed as one program compiled under XLA's default generator, which a script that solves
+QPs without `cpu.configure` gets: the batched float32 QP runs faster under it.
+
 `--timing B` adds a second table: the QP with the swing time a variable
 (`StepProblem.swing_time_min`), batch B, beside the fixed-time solve of the same
 problems in the same run and the quadprog reference (tests/reference.py:
@@ -41,7 +45,7 @@ from reference import (quadprog_matrices, random_problem, random_timing_problem,
                        solve_quadprog, solve_quadprog_timing)
 
 from common import machine  # noqa: E402
-from dcmjax import step  # noqa: E402
+from dcmjax import cpu, step  # noqa: E402
 
 COST_FLOOR = 1e-9   # relative cost errors divide by max(J*, COST_FLOOR)
 
@@ -254,7 +258,10 @@ def main():
 
   solve = step.solve if args.iterations is None else functools.partial(
       step.solve, iterations=args.iterations)
-  batched = jax.jit(jax.vmap(solve))
+  batched = [("dcmjax jit(vmap)", jax.jit(jax.vmap(solve)))]
+  if jax.default_backend() == "cpu" and cpu.FLAGS[0] in os.environ.get("XLA_FLAGS", ""):
+    batched.append(("dcmjax jit(vmap), XLA's default kernel generator", jax.jit(
+        jax.vmap(solve), compiler_options={"xla_cpu_use_fusion_emitters": True})))
   single = jax.jit(solve)
   single_all = jax.jit(functools.partial(solve, boundary="all"))
   compile_notes = []
@@ -277,20 +284,21 @@ def main():
 
     for batch in batches:
       pb = stack_problem(problems[:batch], dtype)
-      log(f"timing dcmjax vmap {name} batch {batch}")
-      sec, comp, reps = time_call(batched, pb)
-      compile_notes.append(f"dcmjax vmap {name} batch {batch}: compile+first {comp:.2f} s, "
-                           f"{reps} repeats")
-      plan = batched(pb)
-      assert plan.cop.dtype == dtype, plan.cop.dtype
-      k = min(batch, n_ref)
-      x = plan_x(plan)[:k]
-      err = errors(x, problems[:k], ref_mats[:k], reference[:k])
-      unconverged = int(batch - np.sum(np.asarray(plan.converged)))
-      if unconverged:
-        compile_notes.append(f"dcmjax vmap {name} batch {batch}: {unconverged} not converged "
-                             "(gap above tolerance)")
-      rows.append(("dcmjax jit(vmap)", name, batch, sec / batch, err))
+      for solver, fn in batched:
+        log(f"timing {solver} {name} batch {batch}")
+        sec, comp, reps = time_call(fn, pb)
+        compile_notes.append(f"{solver} {name} batch {batch}: compile+first {comp:.2f} s, "
+                             f"{reps} repeats")
+        plan = fn(pb)
+        assert plan.cop.dtype == dtype, plan.cop.dtype
+        k = min(batch, n_ref)
+        x = plan_x(plan)[:k]
+        err = errors(x, problems[:k], ref_mats[:k], reference[:k])
+        unconverged = int(batch - np.sum(np.asarray(plan.converged)))
+        if unconverged:
+          compile_notes.append(f"{solver} {name} batch {batch}: {unconverged} not converged "
+                               "(gap above tolerance)")
+        rows.append((solver, name, batch, sec / batch, err))
 
   if not args.no_qpax:
     try:

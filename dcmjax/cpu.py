@@ -2,9 +2,9 @@
 
 XLA:CPU has two code generators for its fused kernels. Under the classic one, dcmjax's
 programs compile faster than under the newer one (jaxlib 0.10's default): on a 2-core CPU
-the test suite in 60% of the time, the humanoid's closed loop in 80%. The reduced-order
-closed loop also runs 1.7x faster under it; the batched float32 step QP runs 1.4x slower
-(benchmarks/RESULTS.md has the figures and their commands). `configure` selects the
+the test suite in 60% of the time, the closed loops in 75–90%. The reduced-order closed
+loop runs about as fast under either; the batched float32 step QP runs 2x slower under
+the classic one (benchmarks/RESULTS.md has the figures and their commands). `configure` selects the
 classic generator through XLA_FLAGS, for the `dcmjax` command, the tests and the
 benchmarks.
 
