@@ -4,9 +4,9 @@ XLA:CPU has two code generators for its fused kernels. Under the classic one, dc
 programs compile faster than under the newer one (jaxlib 0.10's default): on a 2-core CPU
 the test suite in 60% of the time, the closed loops in 75–90%. The reduced-order closed
 loop runs about as fast under either; the batched float32 step QP runs 2x slower under
-the classic one (benchmarks/RESULTS.md has the figures and their commands). `configure` selects the
-classic generator through XLA_FLAGS, for the `dcmjax` command, the tests and the
-benchmarks.
+the classic one (benchmarks/RESULTS.md has the figures and their commands). `configure`
+selects the classic generator through XLA_FLAGS, for the `dcmjax` command, the tests and
+the benchmarks.
 
 XLA reads XLA_FLAGS once, when JAX creates its CPU client at the first computation, so
 `configure` must run before that. The `dcmjax` command calls it at start; a script that
