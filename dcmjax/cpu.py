@@ -8,6 +8,10 @@ the classic one (benchmarks/RESULTS.md has the figures and their commands). `con
 selects the classic generator through XLA_FLAGS, for the `dcmjax` command, the tests and
 the benchmarks.
 
+`materialise` is the other half: XLA:CPU fuses a cheap producer into every kernel that
+reads it, so a value read by several kernels is computed again in each; it has a few
+values computed once instead.
+
 XLA reads XLA_FLAGS once, when JAX creates its CPU client at the first computation, so
 `configure` must run before that. The `dcmjax` command calls it at start; a script that
 imports dcmjax may call it first thing. It changes nothing on an accelerator.
@@ -49,3 +53,19 @@ def configure(environ=None) -> tuple:
   if jaxlib_release() not in KNOWN_JAXLIB:
     return ()
   return add_flags(FLAGS, environ)
+
+
+def materialise(tree):
+  """`tree`, its values unchanged, computed once and stored where XLA:CPU runs the program.
+
+  XLA:CPU fuses a cheap producer into every kernel that reads it: a value that several
+  kernels read (the support polygon, the command) is computed again in each, its whole
+  chain of selects with it. Under an optimization barrier XLA computes it once and the
+  kernels read it from memory. On an accelerator, where recomputing beats the memory
+  traffic, `tree` is returned as it is and the program does not change. Decided by
+  `jax.default_backend()` at trace time.
+  """
+  import jax
+  if jax.default_backend() != "cpu":
+    return tree
+  return jax.lax.optimization_barrier(tree)

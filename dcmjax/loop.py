@@ -42,7 +42,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dcmjax import controller, dcm, polygon
+from dcmjax import controller, cpu, dcm, polygon
 from dcmjax.types import Scenario
 
 REASONS = ("recovered", "nan", "collapsed", "diverged", "no_plan", "step_limit", "not_at_rest")
@@ -217,6 +217,8 @@ def step(plant, params: controller.ControllerParams, state: LoopState, dispatch,
     adjust = lambda c, o: over(replan_step, 0, 0)(robot, params, c, o)
     started = dispatch(request, adjust, started, obs)
   new_ctrl, command = over(controller.finish, 0, 0)(robot, params, started, obs)
+  # The command is read by the plant's every use of it and by the record: computed once.
+  command = cpu.materialise(command)
   new_plant = jax.vmap(plant.step)(plant_state, command)
   new_ctrl = jax.vmap(controller.feedback)(new_ctrl, new_plant.metrics.realised_rate)
   mon = jax.vmap(_watch, (None, None, 0, 0, 0, 0))(robot, limits, ctrl, mon, new_ctrl,

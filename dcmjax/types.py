@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dcmjax import dcm, polygon
+from dcmjax import cpu, dcm, polygon
 
 if TYPE_CHECKING:
   from envs.push import PushSchedule
@@ -88,7 +88,8 @@ def support_polygon(foot, feet, contact):
   # The base foot by a select, not feet[index]: a gather under vmap, slow on XLA:CPU.
   base = jnp.where(contact[0] | ~contact[1], feet[0], feet[1])
   shift = jnp.where(contact[0] & contact[1], feet[1] - feet[0], 0.0)
-  return polygon.sweep(foot + base, shift)
+  # Read by the projection, the trigger and the monitor: computed once (`cpu.materialise`).
+  return cpu.materialise(polygon.sweep(foot + base, shift))
 
 
 def command_support(foot, feet, contact, command: Command):

@@ -1,9 +1,12 @@
-"""`dcmjax.cpu.configure`: the XLA:CPU settings, added only where XLA accepts them."""
+"""`dcmjax.cpu`: the XLA:CPU settings, added only where XLA accepts them, and `materialise`."""
 
 import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from dcmjax import cpu
@@ -43,3 +46,16 @@ def test_the_installed_xla_accepts_the_flags():
   # The suite's own settings (tests/conftest.py), or the flag as the caller set it.
   names = {f.split("=")[0] for f in os.environ.get("XLA_FLAGS", "").split()}
   assert {f.split("=")[0] for f in cpu.FLAGS} <= names
+
+
+def test_materialise_is_the_identity_and_is_kept_in_the_cpu_program():
+  """Values and derivatives unchanged, under vmap and grad; on XLA:CPU the compiled
+  program computes the value once, behind an optimization barrier."""
+  tree = {"a": jnp.arange(6.0).reshape(3, 2), "b": (jnp.array([1.5, -2.0, 0.0]),)}
+  out = jax.jit(jax.vmap(cpu.materialise))(tree)
+  jax.tree.map(np.testing.assert_array_equal, out, tree)
+  grad = jax.grad(lambda x: jnp.sum(jnp.sin(cpu.materialise(x)) * x))(tree["a"])
+  np.testing.assert_allclose(grad, np.cos(tree["a"]) * tree["a"] + np.sin(tree["a"]),
+                             rtol=1e-6)
+  text = jax.jit(lambda x: 2.0 * cpu.materialise(x)).lower(tree["a"]).as_text()
+  assert ("optimization_barrier" in text) == (jax.default_backend() == "cpu")
