@@ -2,11 +2,11 @@
 
 XLA:CPU has two code generators for its fused kernels. Under the classic one, dcmjax's
 programs compile faster than under the newer one (jaxlib 0.10's default): on a 2-core CPU
-the test suite in 60% of the time, the closed loops in 75–90%. The reduced-order closed
-loop runs about as fast under either; the batched float32 step QP runs 2x slower under
-the classic one (benchmarks/RESULTS.md has the figures and their commands). `configure`
-selects the classic generator through XLA_FLAGS, for the `dcmjax` command, the tests and
-the benchmarks.
+the test suite in 60% of the time, the closed loops in 55–90%. Once compiled, the
+reduced-order closed loop runs 1.3–1.7x slower under the classic one and the batched float32
+step QP 2x slower (docs/scaling.md and benchmarks/RESULTS.md have the figures and their
+commands). `configure` selects the classic generator through XLA_FLAGS, for the `dcmjax`
+command, the tests and the benchmarks: their runs compile more than they run.
 
 `materialise` is the other half: XLA:CPU fuses a cheap producer into every kernel that
 reads it, so a value read by several kernels is computed again in each; it has a few
