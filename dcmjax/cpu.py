@@ -9,8 +9,8 @@ commands). `configure` selects the classic generator through XLA_FLAGS, for the 
 command, the tests and the benchmarks: their runs compile more than they run.
 
 `materialise` is the other half: XLA:CPU fuses a cheap producer into every kernel that
-reads it, so a value read by several kernels is computed again in each; it has a few
-values computed once instead.
+reads it, so a value read by several kernels is computed again in each; the closed loop
+passes the few values where that costs most through it, to have them computed once.
 
 XLA reads XLA_FLAGS once, when JAX creates its CPU client at the first computation, so
 `configure` must run before that. The `dcmjax` command calls it at start; a script that

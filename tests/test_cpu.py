@@ -49,8 +49,8 @@ def test_the_installed_xla_accepts_the_flags():
 
 
 def test_materialise_is_the_identity_and_is_kept_in_the_cpu_program():
-  """Values and derivatives unchanged, under vmap and grad; on XLA:CPU the compiled
-  program computes the value once, behind an optimization barrier."""
+  """Values and derivatives unchanged, under vmap and grad; the program lowered for XLA:CPU
+  holds the optimization barrier, one lowered for an accelerator does not."""
   tree = {"a": jnp.arange(6.0).reshape(3, 2), "b": (jnp.array([1.5, -2.0, 0.0]),)}
   out = jax.jit(jax.vmap(cpu.materialise))(tree)
   jax.tree.map(np.testing.assert_array_equal, out, tree)
