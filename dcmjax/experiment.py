@@ -6,9 +6,9 @@ hit its pelvis, once with the DOB and once without (k_d = 0); writes
 `dob.png` (the DOB estimate against the applied force) and `dcm.png` (DCM
 setpoint and estimate, and the VRP, in x and y).
 
-Both runs are the closed loop (`dcmjax.rollout`) with the paper's step trigger
-off (`trigger_margin` 1 km): the PI law with the DOB and the whole-body
-controller, standing. Only a DCM that left what the CMP can hold would still
+Both runs are the closed loop (`dcmjax.simulate` on `paper_config`, the step
+experiments' config) with the paper's step trigger off (`trigger_margin` 1 km): the
+PI law with the DOB and the whole-body controller, standing. Only a DCM that left what the CMP can hold would still
 start a step (`controller.needs_step`).
 
 summary.json, per run:
@@ -60,7 +60,7 @@ def _summary(outcome, series, dt):
   xy = lambda k: series[k][:, :2]
   error = np.linalg.norm(xy("xi_ref") - xy("xi"), axis=-1)
   drift = np.linalg.norm(series["com"][-1, :2] - series["com"][0, :2])
-  fell = bool(np.isfinite(outcome.fall_time[0]))
+  fell = bool(np.isfinite(outcome["fall_time"]))
   return {
       "recovered": not fell and bool(drift < 0.02),
       "fell": fell,
@@ -74,29 +74,37 @@ def _summary(outcome, series, dt):
 STANDING_TRIGGER = 1e3  # m: a trigger margin no DCM reaches: it steps only where the CMP can't hold
 
 
-def run_dob(out_dir: str, gains: str | None = None) -> dict:
-  import jax
+def paper_config(pushes, gains: str | None = None, **overrides):
+  """The experiments' `simulate.SimulateConfig`: the humanoid under the paper's controller
+  (its fixed 0.5 s swing and step box, not dcmjax's default step timing, as in the
+  paper's simulations) for `HORIZON`, `pushes` as `SimulateConfig.pushes`, with the
+  gains of the `gains` JSON file (`config.with_gains`), then `overrides`. Runs of it
+  share one compiled program."""
+  import dataclasses
 
-  import envs
   from dcmjax import config as config_lib
-  from dcmjax import rollout
-  from dcmjax.types import quiet_stance
-  from envs import push
+  from dcmjax import simulate
 
-  config = config_lib.ControllerConfig()
+  config = simulate.SimulateConfig(model="humanoid", pushes=pushes, horizon=HORIZON,
+                                   swing_min=None, swing_speed=None)
   if gains is not None:
     config = config_lib.with_gains(config, gains)
-  params = config_lib.to_params(config)._replace(trigger_margin=STANDING_TRIGGER)
-  plant = envs.make("humanoid")
+  return dataclasses.replace(config, **overrides)
+
+
+def run_dob(out_dir: str, gains: str | None = None) -> dict:
+  from dcmjax import simulate
+
+  config = paper_config(tuple((f, float(np.degrees(a)), t, d) for f, a, t, d in DOB_PUSHES),
+                        gains, trigger_margin=STANDING_TRIGGER)
+  plant, params, scenario, pushes = simulate.build(config)
   os.makedirs(out_dir, exist_ok=True)
+  runs, outcomes = {}, {}
   with plant.scope():
-    scenario = jax.tree.map(lambda x: x[None], quiet_stance(push.make_schedule(*zip(*DOB_PUSHES))))
-    runs, outcomes = {}, {}
     for name, k_d in (("with_dob", params.dob.k_d), ("without_dob", 0.0 * params.dob.k_d)):
-      outcome, rec = rollout.rollout(plant, params._replace(dob=params.dob._replace(k_d=k_d)),
-                                     scenario, HORIZON, record=True)
-      outcomes[name] = jax.tree.map(np.asarray, outcome)
-      runs[name] = {k: np.asarray(v)[0] for k, v in rec._asdict().items()}
+      built = (plant, params._replace(dob=params.dob._replace(k_d=k_d)), scenario, pushes)
+      outcome, runs[name] = simulate.simulate(config, built)
+      outcomes[name] = outcome
   dt = float(plant.robot.dt)
   summary = {name: _summary(outcomes[name], s, dt) for name, s in runs.items()}
   better = 1.0 - summary["with_dob"]["peak_dcm_error"] / summary["without_dob"]["peak_dcm_error"]
@@ -176,16 +184,10 @@ def _rms(error, rows):
 
 def run_step(name: str, out_dir: str, video: str | None = None,
              gains: str | None = None) -> dict:
-  from dcmjax import config as config_lib
   from dcmjax import simulate
   from envs.humanoid import model as humanoid_model
 
-  # The paper's controller: its fixed 0.5 s swing and step box (not dcmjax's default
-  # step timing), as in the paper's simulations.
-  config = simulate.SimulateConfig(model="humanoid", pushes=STEP_PUSHES[name],
-                                   horizon=HORIZON, swing_min=None, swing_speed=None)
-  if gains is not None:
-    config = config_lib.with_gains(config, gains)
+  config = paper_config(STEP_PUSHES[name], gains)
   outcome, series = simulate.run(config, out_dir, video)
   t = series["t"]
   steps = []

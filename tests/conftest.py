@@ -73,8 +73,6 @@ def humanoid_runs(tmp_path_factory):
           series = {k: np.asarray(v, float) for k, v in json.load(f)["series"].items()
                     if k in ("t", "feet", "contact", "configuration", "push", "com")}
       out[name] = (folder, summary, series)
-    config = simulate.SimulateConfig(model="humanoid", pushes=((0.0, 0.0, 0.3, 0.25),),
-                                     horizon=experiment.HORIZON)
-    outcome, series = simulate.simulate(config)
+    outcome, series = simulate.simulate(experiment.paper_config(((0.0, 0.0, 0.3, 0.25),)))
   out["standing"] = (None, outcome, series)
   return out
