@@ -21,6 +21,10 @@ One env-step is one robot advanced one control step (2 physics steps of
 `warp-lang`: `pip install "mujoco-mjx[warp]"`), on the same model and batches.
 Both run under the plant's JAX configuration (`plant.scope()`: x64 off).
 
+`--groups G ...` also times the full stack with the step QPs of G rows solved at once
+(`rollout.rollout`'s `group`; the default is `rollout.default_group`), in turn with the
+rest.
+
 `--cache-check` also times the full stack's first call in two fresh
 processes sharing one new persistent compilation cache: cold, then warm.
 
@@ -164,11 +168,13 @@ def options_sweep(reference, horizon, batch, repeats):
   return rows
 
 
-def full_stack(plant, horizon, batch):
-  """The closed-loop rollout on `plant` (`envs.make("humanoid", ...)`) and its input."""
+def full_stack(plant, horizon, batch, group=None):
+  """The closed-loop rollout on `plant` (`envs.make("humanoid", ...)`) and its input;
+  `group`: the rows whose step QPs are solved at once (`rollout.rollout`'s)."""
   params = controller.default_params()
   scen = scenarios(batch)
-  run = lambda s: rollout.rollout(plant, params, s, horizon, replan=True)[0].recovered
+  run = lambda s: rollout.rollout(plant, params, s, horizon, replan=True,
+                                  group=group)[0].recovered
   return run, scen
 
 
@@ -218,11 +224,15 @@ def main():
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--impls", nargs="+", default=["jax"], choices=humanoid.IMPLS,
                       help="MJX implementations to time (default: jax)")
+  parser.add_argument("--groups", type=int, nargs="+", default=[],
+                      help="also time the full stack with these step-QP groups")
   parser.add_argument("--cache-check", action="store_true")
   parser.add_argument("--options", action="store_true",
                       help="also time MJX-JAX physics under cheaper solver settings, with "
                            "their accuracy against MuJoCo C (at the largest batch)")
   args = parser.parse_args()
+  if any(g < 1 for g in args.groups):
+    parser.error(f"--groups: each must be ≥ 1, got {args.groups}")
   jax.config.update("jax_enable_x64", False)
   # The MJX-JAX plant: MuJoCo C steps its model, and its control step counts the horizon.
   reference = envs.make("humanoid", impl="jax")
@@ -239,23 +249,26 @@ def main():
                envs.make("humanoid", impl=impl, max_batch=batch))
       with plant.scope():
         fn_p, arg_p = physics(plant.env, steps, batch)
-        fn_f, arg_f = full_stack(plant, args.horizon, batch)
-        (first_p, wall_p), (first_f, wall_f) = paired(
-            [(fn_p, (arg_p,)), (fn_f, (arg_f,))], args.repeats)
-      rows.append((impl, batch, first_p - wall_p, batch * steps / wall_p, first_f - wall_f,
-                   batch * steps / wall_f, wall_f / wall_p - 1.0, 1.0 / c_all, 1.0 / c_one))
+        groups = [rollout.default_group(batch)] + args.groups
+        fulls = [full_stack(plant, args.horizon, batch, g) for g in groups]
+        (first_p, wall_p), *timed = paired(
+            [(fn_p, (arg_p,))] + [(fn, (arg,)) for fn, arg in fulls], args.repeats)
+      for group, (first_f, wall_f) in zip(groups, timed):
+        rows.append((impl, batch, group, first_p - wall_p, batch * steps / wall_p,
+                     first_f - wall_f, batch * steps / wall_f, wall_f / wall_p - 1.0,
+                     1.0 / c_all, 1.0 / c_one))
       print(f"done: {impl} batch {batch}", file=sys.stderr, flush=True)
   print(f"date: {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}")
   print(f"machine: {machine()}; JAX backend: {jax.default_backend()}")
   print(f"horizon {args.horizon} s = {steps} control steps of {env.dt * 1e3:.0f} ms; "
         f"MuJoCo C on {threads} threads and on 1\n")
-  print("| MJX impl | batch | MJX physics env-steps/s | full stack env-steps/s | controller overhead | "
-        f"C MuJoCo ({threads} threads) | C MuJoCo (1 thread) | full stack / C ({threads}) | "
-        "compile: physics, full stack (s) |")
-  print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-  for impl, batch, cp, rp, cf, rf, overhead, c_all, c_one in rows:
-    print(f"| {impl} | {batch:,} | {rp:.3g} | {rf:.3g} | {100 * overhead:.0f}% | {c_all:.3g} | "
-          f"{c_one:.3g} | {rf / c_all:.2f} | {cp:.0f}, {cf:.0f} |")
+  print("| MJX impl | batch | step-QP group | MJX physics env-steps/s | full stack env-steps/s "
+        f"| controller overhead | C MuJoCo ({threads} threads) | C MuJoCo (1 thread) | "
+        f"full stack / C ({threads}) | compile: physics, full stack (s) |")
+  print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+  for impl, batch, group, cp, rp, cf, rf, overhead, c_all, c_one in rows:
+    print(f"| {impl} | {batch:,} | {group:,} | {rp:.3g} | {rf:.3g} | {100 * overhead:.0f}% | "
+          f"{c_all:.3g} | {c_one:.3g} | {rf / c_all:.2f} | {cp:.0f}, {cf:.0f} |")
   if args.options:
     batch = max(args.batches)
     print(f"\nMJX-JAX physics under other solver settings, batch {batch:,}, one 8 ms control "
