@@ -8,8 +8,8 @@ setpoint and estimate, and the VRP, in x and y).
 
 Both runs are the closed loop (`dcmjax.simulate` on `paper_config`, the step
 experiments' config) with the paper's step trigger off (`trigger_margin` 1 km): the
-PI law with the DOB and the whole-body controller, standing. Only a DCM that left what the CMP can hold would still
-start a step (`controller.needs_step`).
+PI law with the DOB and the whole-body controller, standing. Only a DCM that left
+what the CMP can hold would still start a step (`controller.needs_step`).
 
 summary.json, per run:
   recovered: bool, standing at the end (no fall, and the CoM back within 2 cm
