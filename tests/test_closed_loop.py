@@ -250,10 +250,12 @@ def test_quiet_standing_stays_put_and_the_dob_sees_the_push(push_sweep):
 
 
 def test_height_offset_recovers_with_time_varying_omega():
-  """4 cm low at t = 0: the z law (k_ξ,z = 7.5) lifts the CoM back while x-y stay balanced."""
-  scen = pushes([0.0, 120.0], [0.0, 0.0])
-  scen = scen._replace(dz=jnp.full(2, -0.04, jnp.float32))
-  out, rec = rollout.rollout(PLANT, PARAMS, scen, 3.0, record=True)
+  """4 cm low at t = 0: the z law (k_ξ,z = 7.5) lifts the CoM back while x-y stay balanced,
+  standing and under pushes up to 120 N. (7 pushes, 4 s, recorded: `push_sweep`'s
+  program.)"""
+  scen = pushes(np.linspace(0.0, 120.0, 7), np.zeros(7))
+  scen = scen._replace(dz=jnp.full(7, -0.04, jnp.float32))
+  out, rec = rollout.rollout(PLANT, PARAMS, scen, 4.0, record=True)
   z = np.asarray(rec.com[:, :, 2])
   assert np.all(np.asarray(out.recovered))
   assert np.all(np.asarray(out.steps) == 0)

@@ -22,27 +22,38 @@ def pd_torques(qpos_leg, qvel_leg, bias_leg, q_star):
   return bias_leg + KP * (q_star - qpos_leg) - KD * qvel_leg
 
 
-def test_mjx_rollout_agrees_with_mujoco_c(env):
+@pytest.fixture(scope="module")
+def programs(env):
+  """The compiled programs the tests here share (float32): the reset, and `run`: 1 s of
+  control steps from a state under the hold law times `gain` (0: no torque), each step's
+  qpos, measured momentum rate and contact flags."""
+  idx = env.idx
+  q_star = env.stand_qpos[idx.qadr]
+  steps = int(round(1.0 / env.dt))
+
+  @jax.jit
+  def run(state, gain):
+    def body(state, _):
+      d = state.data
+      tau = gain * pd_torques(d.qpos[idx.qadr], d.qvel[idx.dadr], d.qfrc_bias[idx.dadr],
+                              jnp.asarray(q_star, d.qpos.dtype))
+      state = env.step(state, tau)
+      return state, (state.data.qpos, state.obs.ldot, state.obs.contact)
+    return jax.lax.scan(body, state, None, length=steps)[1]
+
+  return jax.jit(env.reset), run
+
+
+def test_mjx_rollout_agrees_with_mujoco_c(env, programs):
   """1 s under the same controller and a 60 N pelvis push: float32 MJX beside float64 C."""
   idx = env.idx
   schedule = push.push(60.0, 0.4, onset=0.2, duration=0.25)
   steps = int(round(1.0 / env.dt))
   q_star = env.stand_qpos[idx.qadr]
-
-  @jax.jit
-  def run(key):
-    state = env.reset(key, quiet_stance(schedule))
-
-    def body(state, _):
-      d = state.data
-      tau = pd_torques(d.qpos[idx.qadr], d.qvel[idx.dadr], d.qfrc_bias[idx.dadr],
-                       jnp.asarray(q_star, d.qpos.dtype))
-      state = env.step(state, tau)
-      return state, state.data.qpos
-    return jax.lax.scan(body, state, None, length=steps)[1]
-
+  reset, run = programs
   with jax.enable_x64(False):
-    mjx_qpos = np.asarray(run(jax.random.key(0)))
+    state = reset(jax.random.key(0), quiet_stance(schedule))
+    mjx_qpos = np.asarray(run(state, jnp.float32(1.0))[0])
 
   model = env.model
   data = mujoco.MjData(model)
@@ -68,36 +79,36 @@ def test_mjx_rollout_agrees_with_mujoco_c(env):
   assert error[7:].max() < 1e-2
 
 
-def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env):
+def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env, programs):
   """Off the ground, m·Δv_com/Δt must equal m g + F.
 
   To first order in the step: v_com = J_com(q) q̇ is evaluated at two
   configurations, and the push on the pelvis (not at the CoM) turns the body.
-  The reset, the lift and three steps are one jitted program (MJX op by op
-  takes about a minute to dispatch a reset on this CPU).
+  The robot is lifted 1 m off the stand and falls without torque (`run`, gain 0); the
+  third step's momentum rate is read, long before it lands. Each part is jitted (MJX op
+  by op takes about a minute to dispatch a reset on this CPU).
   """
   from mujoco import mjx
   schedule = push.push(50.0, 1.0, onset=0.0, duration=1.0)
+  reset, run = programs
 
   @jax.jit
-  def fall(key):
-    state = env.reset(key, quiet_stance(schedule))
+  def lift(state):
     lifted = mjx.forward(env.mjx_model, state.data.replace(qpos=state.data.qpos.at[2].add(1.0)))
-    state = state._replace(data=lifted,
-                           momentum=env.mass * humanoid.com_state(env.mjx_model, lifted)[1])
-    still = jnp.zeros(len(env.idx.actuators))
-    state = jax.lax.fori_loop(0, 3, lambda _, s: env.step(s, still), state)
-    return state, env.reset(key, quiet_stance(push.push(0.0, 0.0))).obs
+    return state._replace(data=lifted,
+                          momentum=env.mass * humanoid.com_state(env.mjx_model, lifted)[1])
 
   with jax.enable_x64(False):
-    state, obs = fall(jax.random.key(0))
+    state = reset(jax.random.key(0), quiet_stance(schedule))
+    _, ldot, contact = run(lift(state), jnp.float32(0.0))
   expected = np.array([50 * np.cos(1.0), 50 * np.sin(1.0), -env.mass * 9.81])
-  np.testing.assert_allclose(np.asarray(state.obs.ldot), expected, rtol=0.02, atol=0.05)
-  assert not np.any(np.asarray(state.obs.contact))
-  # The observation at the stand keyframe, from the same program.
-  np.testing.assert_allclose(np.asarray(obs.feet), [[0.0, -0.076], [0.0, 0.076]], atol=2e-3)
-  np.testing.assert_allclose(float(obs.com[2]), 0.94, atol=0.02)
-  assert np.all(np.asarray(obs.contact))
+  np.testing.assert_allclose(np.asarray(ldot[2]), expected, rtol=0.02, atol=0.05)
+  assert not np.any(np.asarray(contact[2]))
+  # The observation at the stand keyframe.
+  np.testing.assert_allclose(np.asarray(state.obs.feet), [[0.0, -0.076], [0.0, 0.076]],
+                             atol=2e-3)
+  np.testing.assert_allclose(float(state.obs.com[2]), 0.94, atol=0.02)
+  assert np.all(np.asarray(state.obs.contact))
   assert abs(env.mass - 59.0) < 0.5
   with pytest.raises(ValueError, match="substeps"):
     humanoid.HumanoidEnv(env.model, substeps=0)

@@ -118,7 +118,7 @@ def test_a_window_of_one_time_is_the_fixed_problem():
   problems = [random_problem(rng, n_corners=6) for _ in range(N_PROBLEMS)]
   fixed = _stack(problems, jnp.float64)
   window = fixed._replace(swing_time_min=fixed.swing_time, swing_time_max=fixed.swing_time,
-                          timing_weight=jnp.full(fixed.omega.shape, 3.0))
+                          timing_weight=jnp.full(fixed.omega.shape, 3.0, fixed.omega.dtype))
   a, b = (SOLVE(x) for x in (fixed, window))
   for name in step.StepPlan._fields:
     if name in ("converged", "swing_time"):
@@ -140,15 +140,13 @@ def test_a_heavy_weight_keeps_the_nominal_swing_time(sweep):
   np.testing.assert_allclose(plan.swing_time, nominal, atol=1e-5)
 
 
-def test_gradients_hold_the_chosen_swing_time():
+def test_gradients_hold_the_chosen_swing_time(sweep):
   """jax.grad of the footstep through the timing solve is the fixed-T solve's at the chosen
-  T, and that matches central differences at that T."""
-  rng = np.random.default_rng(11)
-  p = _stack([random_timing_problem(rng, 6) for _ in range(1)], jnp.float64)
-  one = jax.tree.map(lambda x: x[0], p)
-  plan = step.solve(one)
-  at_t = one._replace(swing_time=plan.swing_time, swing_time_min=None, swing_time_max=None,
-                      timing_weight=None)
+  T (the sweep's float64 plan), and that matches central differences at that T."""
+  problems, _, plans = sweep
+  one = jax.tree.map(lambda x: x[0], _stack(problems[:1], jnp.float64))
+  at_t = one._replace(swing_time=jnp.asarray(plans[jnp.float64]["swing_time"][0]),
+                      swing_time_min=None, swing_time_max=None, timing_weight=None)
   f = lambda q, xi0: step.solve(q._replace(xi0=xi0)).footstep[0]
   g_timing = jax.jit(jax.grad(lambda x: f(one, x)))(one.xi0)
   h = 1e-6
