@@ -36,11 +36,12 @@ HUMANOID_EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
 # The files by the time they take on 2 cores, longest first: with `--no-loadscope-reorder`
 # (pyproject.toml) pytest-xdist hands them out in this order, so that the workers finish
 # together.
-HEAVY = ("test_tune_humanoid.py", "test_step_timing.py", "test_closed_loop.py", "test_tune.py",
+HEAVY = ("test_tune_humanoid.py", "test_warp.py", "test_closed_loop.py", "test_tune.py",
          "test_capture.py", "test_humanoid_step.py", "test_humanoid_control.py",
-         "test_humanoid_env.py", "test_sharding.py", "test_step.py", "test_protocol.py",
-         "test_readme.py", "test_stored_map.py", "test_cli.py", "test_humanoid_model.py",
-         "test_simulate.py", "test_step_certificate.py", "test_contact.py")
+         "test_step_timing.py", "test_step.py", "test_sharding.py", "test_protocol.py",
+         "test_cli.py", "test_humanoid_env.py", "test_readme.py", "test_stored_map.py",
+         "test_humanoid_model.py", "test_simulate.py", "test_step_certificate.py",
+         "test_contact.py")
 
 
 def pytest_collection_modifyitems(items):
