@@ -157,6 +157,7 @@ def test_gradients_hold_the_chosen_swing_time(sweep):
     return jax.grad(lambda y: f(at_t, y))(x), jax.vmap(lambda d: f(at_t, x + d))(shifts)
 
   g_fixed, values = fixed(one.xi0)
+  assert np.abs(np.asarray(g_fixed)).max() > 0.1  # the footstep moves with the DCM
   np.testing.assert_allclose(g_timing, g_fixed, rtol=1e-10, atol=1e-12)
   central = (values[:2] - values[2:]) / (2 * h)
   np.testing.assert_allclose(g_fixed, central, rtol=1e-5, atol=1e-7)
