@@ -48,12 +48,12 @@ def test_mjx_rollout_agrees_with_mujoco_c(env, programs):
   """1 s under the same controller and a 60 N pelvis push: float32 MJX beside float64 C."""
   idx = env.idx
   schedule = push.push(60.0, 0.4, onset=0.2, duration=0.25)
-  steps = int(round(1.0 / env.dt))
   q_star = env.stand_qpos[idx.qadr]
   reset, run = programs
   with jax.enable_x64(False):
     state = reset(jax.random.key(0), quiet_stance(schedule))
     mjx_qpos = np.asarray(run(state, jnp.float32(1.0))[0])
+  steps = len(mjx_qpos)
 
   model = env.model
   data = mujoco.MjData(model)
