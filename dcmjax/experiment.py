@@ -49,9 +49,10 @@ import os
 import numpy as np
 
 EXPERIMENTS = ("dob", "step-forward", "step-diagonal")
-# (magnitude N, direction rad, onset s, duration s): four pelvis pushes, the largest 75 N.
-DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 2.0, 0.3), (50.0, np.pi, 3.5, 0.3),
-              (60.0, np.pi / 2, 5.0, 0.3))
+# (magnitude N, direction deg, onset s, duration s), as `SimulateConfig.pushes`: four pelvis
+# pushes, the largest 75 N.
+DOB_PUSHES = ((40.0, 0.0, 0.5, 0.3), (75.0, 0.0, 2.0, 0.3), (50.0, 180.0, 3.5, 0.3),
+              (60.0, 90.0, 5.0, 0.3))
 # One horizon for the three experiments, so that they share one compiled program.
 HORIZON = 7.0
 
@@ -95,8 +96,7 @@ def paper_config(pushes, gains: str | None = None, **overrides):
 def run_dob(out_dir: str, gains: str | None = None) -> dict:
   from dcmjax import simulate
 
-  config = paper_config(tuple((f, float(np.degrees(a)), t, d) for f, a, t, d in DOB_PUSHES),
-                        gains, trigger_margin=STANDING_TRIGGER)
+  config = paper_config(DOB_PUSHES, gains, trigger_margin=STANDING_TRIGGER)
   plant, params, scenario, pushes = simulate.build(config)
   os.makedirs(out_dir, exist_ok=True)
   runs, outcomes = {}, {}

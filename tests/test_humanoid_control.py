@@ -27,7 +27,8 @@ def test_dob_experiment_writes_the_summary_contract(humanoid_runs):
   # The applied impulse, summed independently over the control steps (force held over
   # each, from the step's start time, which the float32 plant accumulates).
   dt = 0.008
-  schedule = push.make_schedule(*zip(*experiment.DOB_PUSHES))
+  force, direction, onset, duration = np.asarray(experiment.DOB_PUSHES).T
+  schedule = push.make_schedule(force, np.radians(direction), onset, duration)
   times = np.concatenate([[0.0], np.cumsum(np.full(int(round(experiment.HORIZON / dt)) - 1,
                                                    dt, np.float32), dtype=np.float32)])
   impulse = sum(np.asarray(push.force(schedule, t)) for t in times.astype(np.float32)) * dt
