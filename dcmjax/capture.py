@@ -159,16 +159,22 @@ def _plant_options(config: CaptureConfig) -> dict:
   return options
 
 
-def resolve(config: CaptureConfig, max_batch: int | None = None):
-  """(the config with every plant key the plant's value, the plant); ValueError naming a
-  bad key. `max_batch`: the most robots a chunk steps together, for a plant that sizes
-  buffers by it (MJX-Warp's contacts)."""
+def make_plant(config: CaptureConfig, max_batch: int | None = None):
+  """The plant of `config` (its keys not yet resolved); ValueError naming a bad key.
+  `max_batch`: the most robots a chunk steps together, for a plant that sizes buffers by
+  it (MJX-Warp's contacts)."""
   if config.model not in envs.NAMES:
     raise ValueError(f"model: {config.model!r} is not one of {', '.join(envs.NAMES)}")
   options = _plant_options(config)
   if max_batch is not None and "max_batch" in envs.default_config(config.model):
     options["max_batch"] = max_batch
-  plant = envs.make(config.model, **options)
+  return envs.make(config.model, **options)
+
+
+def resolve(config: CaptureConfig, max_batch: int | None = None):
+  """(the config with every plant key the plant's value, the plant); ValueError naming a
+  bad key. `max_batch`: as for `make_plant`."""
+  plant = make_plant(config, max_batch)
   robot = plant.robot
   with plant.scope():  # jitted: one small program, not MJX's forward op by op
     feet = np.asarray(jax.jit(plant.reset)(jax.random.key(0), quiet_stance(
@@ -495,7 +501,10 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
     check_space(config, envs.make(config.model))
   given = config_json(config)  # what reruns it exactly: the plant made from the same keys
   requested = config
-  config, plant = resolve(config)
+  # A plant whose buffers are sized for all the robots it steps together (MJX-Warp's
+  # contacts) is made for one robot here: it resolves the config and measures the chunk
+  # size, and the rollouts get one sized for a chunk (below).
+  config, plant = resolve(config, max_batch=1)
   params = check(config, plant)
   phases = config.swing + config.double_support + config.final_double_support
   if config.horizon < phases + 0.5:
@@ -510,11 +519,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
   text = config_json(config)
   digest = hashlib.sha256(text.encode()).hexdigest()[:16]
   chunk_dir = out + ".chunks"
-  # A plant whose buffers are sized for all the robots it steps together (MJX-Warp's
-  # contacts, for `max_batch` of them) is measured for the chunk size as made for one.
-  probe = lambda: plant if plant.max_batch is None else resolve(requested, max_batch=1)[1]
   manifest = _open_chunks(chunk_dir, digest, given, total,
-                          lambda: _chunk_size(config, probe(), total), out)
+                          lambda: _chunk_size(config, plant, total), out)
   size = manifest["chunk"]
   n_chunks = -(-total // size)
   rows = lambda c: min((c + 1) * size, total) - c * size
@@ -533,8 +539,8 @@ def run(config: CaptureConfig, out: str, progress: bool = True) -> dict:
             f"chunk(s) in {chunk_dir}: {', '.join(corrupt)}", file=sys.stderr)
     devices = jax.local_devices()
     padded = -(-size // len(devices)) * len(devices)  # a whole share for every device
-    if plant.max_batch is not None and padded > plant.max_batch:  # buffers sized for a chunk
-      plant = resolve(requested, max_batch=padded)[1]
+    if plant.max_batch is not None:  # buffers sized for a chunk
+      plant = make_plant(requested, max_batch=padded)
     steps = int(round(config.horizon / config.dt))
     t0, ran = time.perf_counter(), 0
     for c in mine:
