@@ -1,6 +1,7 @@
 """Gain tuning: the loss's gradients against central differences, no NaN through
 falls, the loop against `rollout.rollout`, the optimisers, `run`'s files and bad input."""
 
+import importlib.util
 import json
 import os
 
@@ -13,6 +14,9 @@ from jax.flatten_util import ravel_pytree
 from dcmjax import controller, rollout, tracking, tune
 
 F64 = jnp.float64
+# The CMA-ES baseline's tests need evosax, an extra of its own (pyproject.toml).
+NEEDS_EVOSAX = pytest.mark.skipif(importlib.util.find_spec("evosax") is None,
+                                  reason='needs evosax: pip install ".[test,baselines]"')
 # Pushes (magnitude N, direction deg, onset s, duration s) over a 2 s horizon:
 # held without a step, one reactive step, a hard push that falls.
 PUSHES = [(60.0, 30.0, 0.1, 0.2), (170.0, 10.0, 0.1, 0.25), (600.0, 200.0, 0.1, 0.3)]
@@ -136,12 +140,18 @@ def test_unknown_model():
     tune.make_loss("thor")
 
 
-def test_cma_es_and_random_search_on_a_quadratic():
-  """evosax's CMA-ES through `cma_es` (the box scaling, the penalty, the budget) finds the
-  minimum of an ill-conditioned quadratic; random search keeps its first point."""
-  lo, hi = -np.ones(6), np.ones(6)
+def _quadratic():
+  """The box [-1, 1]⁶ and an ill-conditioned quadratic with its minimum inside."""
   target = np.linspace(-0.5, 0.6, 6)
-  f = lambda x: float(np.sum((np.arange(1, 7) * (x - target)) ** 2))
+  return -np.ones(6), np.ones(6), target, lambda x: float(
+      np.sum((np.arange(1, 7) * (x - target)) ** 2))
+
+
+@NEEDS_EVOSAX
+def test_cma_es_on_a_quadratic():
+  """evosax's CMA-ES through `cma_es` (the box scaling, the penalty, the budget) finds the
+  minimum of an ill-conditioned quadratic."""
+  lo, hi, target, f = _quadratic()
   theta, losses, _, points = tune.cma_es(f, lo, hi, np.zeros(6), 601, seed=1)
   assert len(losses) == len(points) == 601 and losses[0] == f(np.zeros(6))
   assert min(losses) < 1e-4
@@ -151,6 +161,10 @@ def test_cma_es_and_random_search_on_a_quadratic():
   edge = lambda x: float(np.sum((x - 1.5) ** 2))
   theta, losses, _, _ = tune.cma_es(edge, lo, hi, np.zeros(6), 300, seed=2)
   np.testing.assert_allclose(theta, hi, atol=0.02)
+
+
+def test_random_search_keeps_its_first_point():
+  lo, hi, _, f = _quadratic()
   theta, losses, _, _ = tune.random_search(f, lo, hi, np.zeros(6), 200, seed=1)
   assert losses[0] == f(np.zeros(6)) and min(losses) < losses[0]
 
@@ -181,12 +195,14 @@ def test_fit_lowers_the_loss_and_keeps_the_bounds():
   np.testing.assert_array_equal(tuned.gains.k_xi[2], params0.gains.k_xi[2])
 
 
+RUN = dict(steps=2, n=3, horizon=1.0, directions=MAP[0], magnitudes=MAP[1], progress=False)
+
+
 def test_run_writes_gains_and_results(tmp_path):
   out = str(tmp_path / "tune")
   # The held-out map of the ranking test below and of the cross-check: one program.
-  tune.run("lip", out, steps=2, n=3, horizon=1.0, baselines=True, evaluations=9,
-           seeds=(0, 1), directions=MAP[0], magnitudes=MAP[1], progress=False)
-  for name in ("gains.json", "result.json", "loss.png", "compare.png"):
+  tune.run("lip", out, **RUN)
+  for name in ("gains.json", "result.json", "loss.png"):
     assert os.path.getsize(os.path.join(out, name)) > 0, name
   with open(os.path.join(out, "result.json")) as f:
     saved = json.load(f)
@@ -203,13 +219,6 @@ def test_run_writes_gains_and_results(tmp_path):
     # Some pushes are recovered, some fall, none does both.
     recovered, falls = round(18 * held[name]["recovered"]), held[name]["falls"]
     assert 0 < recovered < 18 and 0 < falls <= 18 - recovered
-  c = saved["comparison"]
-  assert c["target"] == "CMA-ES's best held-out value" and c["seeds"] == [0, 1]
-  for key in ("gradient", "cmaes", "random"):
-    assert len(c[f"{key}_rollouts_to_target"]) == 2
-  # CMA-ES reaches its own best, within its budget of 9 evaluations of 3 rollouts.
-  assert all(3 <= r <= 27 for r in c["cmaes_rollouts_to_target"])
-  assert c["budget_rollouts"] == 27
   with open(os.path.join(out, "gains.json")) as f:
     gains = json.load(f)
   assert set(gains) == {"gains", "dob", "Q", "R", "C", "trigger_margin"}
@@ -219,6 +228,21 @@ def test_run_writes_gains_and_results(tmp_path):
   np.testing.assert_allclose(params.gains.k_xi, gains["gains"]["k_xi"], rtol=1e-6)
   np.testing.assert_allclose(params.R, gains["R"], rtol=1e-6)
   assert float(params.dob.smoothing) == 1.0
+
+
+@NEEDS_EVOSAX
+def test_run_compares_the_gradient_with_cma_es_and_random_search(tmp_path):
+  out = str(tmp_path / "tune")
+  tune.run("lip", out, baselines=True, evaluations=9, seeds=(0, 1), **RUN)
+  assert os.path.getsize(os.path.join(out, "compare.png")) > 0
+  with open(os.path.join(out, "result.json")) as f:
+    c = json.load(f)["comparison"]
+  assert c["target"] == "CMA-ES's best held-out value" and c["seeds"] == [0, 1]
+  for key in ("gradient", "cmaes", "random"):
+    assert len(c[f"{key}_rollouts_to_target"]) == 2
+  # CMA-ES reaches its own best, within its budget of 9 evaluations of 3 rollouts.
+  assert all(3 <= r <= 27 for r in c["cmaes_rollouts_to_target"])
+  assert c["budget_rollouts"] == 27
 
 
 def test_cli_registers_tune():
