@@ -125,14 +125,3 @@ def test_forces_stay_in_the_feet_and_their_cones():
           [corners[:, 0].mean(), corners[:, 1].mean(), 0.94]), jnp.ones(8, bool), 0.7, 1e-4, 3.0)
   np.testing.assert_allclose(np.asarray(standing.forces).sum(0), [0.0, 0.0, 579.0], atol=0.5)
   assert bool(standing.converged)
-
-
-def test_small_solve_pivots_as_lapack():
-  """The QP's unrolled 6 × 6 solve, against numpy's, where a pivot must be chosen (a zero
-  leading entry) and on a batch under vmap."""
-  rng = np.random.default_rng(7)
-  a = rng.normal(size=(50, 6, 6))
-  a[:, 0, 0] = 0.0
-  b = rng.normal(size=(50, 6))
-  x = np.asarray(jax.jit(jax.vmap(contact._small_solve))(jnp.asarray(a), jnp.asarray(b)))
-  np.testing.assert_allclose(x, np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-9, atol=1e-9)

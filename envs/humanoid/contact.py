@@ -41,6 +41,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs.humanoid import linalg
+
 
 class Distribution(NamedTuple):
   forces: jax.Array     # (C, 3) N, at the corners, world frame
@@ -106,28 +108,6 @@ def _line_search(A, w, eps, z, direction):
   return jnp.where(values[0] > 0, t, 0.0)
 
 
-def _small_solve(a, b):
-  """x with a x = b, a (n, n) small (here 6 × 6): Gaussian elimination with partial
-  pivoting, as LAPACK's getrf/getrs, unrolled over the columns. Under vmap it is a few
-  dozen elementwise batched ops, several times cheaper on a CPU than a batched LAPACK call
-  for matrices this small."""
-  n = a.shape[-1]
-  m = jnp.concatenate([a, b[:, None]], axis=1)  # the trailing block [a | b] still to reduce
-  pivots = []                                   # the rows of [U | y], each from its diagonal on
-  for k in range(n):
-    p = jnp.argmax(jnp.abs(m[:, 0]))
-    pivot = m[p]
-    m = jnp.where((jnp.arange(n - k) == p)[:, None], m[0], m)  # row p takes the old top row
-    pivots.append(pivot)
-    m = m[1:, 1:] - (m[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
-  x = []  # x_{n−1}, x_{n−2}, ...: back substitution
-  for k in reversed(range(n)):
-    row = pivots[k]
-    rest = row[1:-1] @ jnp.stack(x[::-1]) if x else 0.0
-    x.append((row[-1] - rest) / row[0])
-  return jnp.stack(x[::-1])
-
-
 def solve(A, w, eps, iterations: int = 16, tolerance: float = 1e-4):
   """min ½‖Aλ − w‖² + ½ε‖λ‖² over λ ≥ 0 (see the module docstring); (λ, cost, gap, converged).
 
@@ -136,14 +116,14 @@ def solve(A, w, eps, iterations: int = 16, tolerance: float = 1e-4):
   dtype = w.dtype
   eye = jnp.eye(A.shape[0], dtype=dtype)
   # Start at the unconstrained least squares, λ = −Aᵀz0 with z0 = −(AAᵀ + ε)⁻¹ w.
-  z = -_small_solve(A @ A.T + eps * eye, w)
+  z = -linalg.small_solve(A @ A.T + eps * eye, w)
 
   def newton(_, z):
     lam = jnp.maximum(-(A.T @ z), 0.0)
     grad = A @ lam - w - eps * z
     used = (lam > 0).astype(dtype)
     hess = (A * used) @ A.T + eps * eye
-    direction = _small_solve(hess, grad)
+    direction = linalg.small_solve(hess, grad)
     return z + _line_search(A, w, eps, z, direction) * direction
 
   z = jax.lax.fori_loop(0, iterations, newton, z)

@@ -20,8 +20,9 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
      −J̇q̇, less a PD that presses it flat and holds its yaw where it was put
      down), and each foot in the air on its path (`swing_reference`), level;
    and, of those, best meet the pelvis's orientation PD (an acceleration) and
-   a weak joint PD towards the stand pose. Then τ = M q̈ + h − J_cᵀ f on the
-   actuated joints. The waist is left to take the moment the feet make, as
+   a weak joint PD towards the stand pose (a least-squares problem under
+   equalities, solved in the equalities' null space: `linalg.equality_qp`).
+   Then τ = M q̈ + h − J_cᵀ f on the actuated joints. The waist is left to take the moment the feet make, as
    the pelvis is held.
 
 `envs.humanoid.plant.HumanoidPlant` puts this under the closed loop. Pure JAX
@@ -35,7 +36,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from dcmjax import dcm
-from envs.humanoid import contact, mjx_adapter
+from envs.humanoid import contact, linalg, mjx_adapter
 
 
 class WholeBodyGains(NamedTuple):
@@ -148,9 +149,7 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   w = jnp.where(upper, gains.upper_weight, gains.posture_weight)[:, None] * joint
   H = jacr.T @ jacr + joint.T @ w + 1e-6 * jnp.eye(m.nv, dtype=dtype)
   g = jacr.T @ want + w.T @ posture
-  n = E.shape[0]
-  kkt = jnp.block([[H, E.T], [E, jnp.zeros((n, n), dtype)]])
-  qacc = jnp.linalg.solve(kkt, jnp.concatenate([g, e]))[:m.nv]
+  qacc = linalg.equality_qp(H, g, E, e)
   gravity = jnp.array([0.0, 0.0, mass * dcm.GRAVITY], dtype)
   cop = jnp.sum(f[:, 2:] * corners[:, :2], axis=0) / jnp.maximum(jnp.sum(f[:, 2]), 1e-6)
   return (M @ qacc + h - contact_force)[dadr], jnp.sum(f, axis=0) - gravity, cop, dist

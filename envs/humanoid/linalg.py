@@ -1,0 +1,62 @@
+"""Small dense solves for the whole-body controller, written out for batches.
+
+Under `vmap` on a CPU, a batched LAPACK call for matrices of a few dozen rows
+costs more than its arithmetic; Gaussian elimination unrolled over the columns
+is a few dozen elementwise batched operations instead. Both functions here
+pivot as LAPACK's getrf does (partial pivoting), so they are as stable.
+"""
+
+import jax.numpy as jnp
+
+
+def small_solve(a, b):
+  """x with a x = b, a (n, n) small (the contact QP's 6 × 6): Gaussian elimination with
+  partial pivoting, as LAPACK's getrf/getrs, unrolled over the columns."""
+  n = a.shape[-1]
+  m = jnp.concatenate([a, b[:, None]], axis=1)  # the trailing block [a | b] still to reduce
+  pivots = []                                   # the rows of [U | y], each from its diagonal on
+  for k in range(n):
+    p = jnp.argmax(jnp.abs(m[:, 0]))
+    pivot = m[p]
+    m = jnp.where((jnp.arange(n - k) == p)[:, None], m[0], m)  # row p takes the old top row
+    pivots.append(pivot)
+    m = m[1:, 1:] - (m[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
+  x = []  # x_{n−1}, x_{n−2}, ...: back substitution
+  for k in reversed(range(n)):
+    row = pivots[k]
+    rest = row[1:-1] @ jnp.stack(x[::-1]) if x else 0.0
+    x.append((row[-1] - rest) / row[0])
+  return jnp.stack(x[::-1])
+
+
+def equality_qp(H, g, E, e):
+  """argmin over x of ½ xᵀH x − gᵀx subject to E x = e, by the null-space method.
+
+  H (n, n) symmetric, positive definite on E's null space; g (n,); E (m, n), 0 < m ≤ n, of
+  full row rank; e (m,). Gaussian elimination with partial pivoting on [Eᵀ | I] gives
+  T = L⁻¹P with T Eᵀ = [U; 0] (P Eᵀ = L U, U (m, m) upper triangular). The last n − m
+  rows of T span E's null space, N = T_lowᵀ; x0 = T_upᵀ w with Uᵀ w = e solves E x0 = e;
+  then x = x0 + N u, u from the (n − m)-square reduced system Nᵀ H N u = Nᵀ(g − H x0).
+  For the humanoid's inverse dynamics (n = 21, m = 18) that is about a third of the
+  arithmetic of the (n + m)-square KKT system, and the same pivoting.
+  """
+  m, n = E.shape
+  if H.shape != (n, n) or g.shape != (n,) or e.shape != (m,) or not 0 < m <= n:
+    raise ValueError(f"equality_qp: expected H (n, n), g (n,), E (m, n) with 0 < m ≤ n, e (m,); "
+                     f"got H {H.shape}, g {g.shape}, E {E.shape}, e {e.shape}")
+  work = jnp.concatenate([E.T, jnp.eye(n, dtype=E.dtype)], axis=1)  # [Eᵀ | I], to reduce
+  pivots = []  # pivots[k]: [U[k, k:] | T[k]], the pivot row of step k
+  for k in range(m):
+    p = jnp.argmax(jnp.abs(work[:, 0]))
+    pivot = work[p]
+    work = jnp.where((jnp.arange(n - k) == p)[:, None], work[0], work)
+    pivots.append(pivot)
+    work = work[1:, 1:] - (work[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
+  w = []  # Uᵀ w = e, forward substitution
+  for i in range(m):
+    w.append((e[i] - sum(pivots[j][i - j] * w[j] for j in range(i))) / pivots[i][0])
+  x0 = jnp.stack(w) @ jnp.stack([row[m - k:] for k, row in enumerate(pivots)])
+  if m == n:
+    return x0
+  N = work.T                                                          # (n, n − m)
+  return x0 + N @ small_solve(N.T @ (H @ N), N.T @ (g - H @ x0))
