@@ -125,3 +125,23 @@ def test_forces_stay_in_the_feet_and_their_cones():
           [corners[:, 0].mean(), corners[:, 1].mean(), 0.94]), jnp.ones(8, bool), 0.7, 1e-4, 3.0)
   np.testing.assert_allclose(np.asarray(standing.forces).sum(0), [0.0, 0.0, 579.0], atol=0.5)
   assert bool(standing.converged)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_controllers_budget_converges_with_whole_feet_down(dtype):
+  """The whole-body controller runs `wholebody.CONTACT_ITERATIONS` Newton steps, not the
+  default 16, and it puts whole feet down: on random loads on both feet, the right or the
+  left, 99% converge (the loads of humanoid rollouts need 6)."""
+  from envs.humanoid import wholebody
+  rng = np.random.default_rng(11)
+  n = 400
+  corners, com, _, force, moment, mu = _problems(rng, n)
+  feet = rng.integers(0, 3, n)                      # both, the right only, the left only
+  active = np.repeat(np.stack([feet != 2, feet != 1], 1), 4, axis=1)
+  A, w, eps = (np.stack(x) for x in zip(*[
+      _data((corners[i], com[i], active[i], force[i], moment[i], mu[i]), dtype)
+      for i in range(n)]))
+  budget = jax.jit(jax.vmap(lambda A, w, e: contact.solve(A, w, e,
+                                                          wholebody.CONTACT_ITERATIONS)))
+  converged = np.asarray(budget(A, w, eps)[3])
+  assert converged.mean() >= 0.99, converged.mean()

@@ -125,7 +125,7 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   in_contact = jnp.repeat(active, sole.shape[1])
   force, moment = wrench(m, d, idx, momentum_rate, mass, cop, gains)
   dist = contact.distribute(force, moment, corners, com, in_contact, gains.friction,
-                            gains.regularisation, gains.moment_lever)
+                            gains.regularisation, gains.moment_lever, CONTACT_ITERATIONS)
   f = dist.forces
   M, h = mjx_adapter.full_m(m, d), d.qfrc_bias
   contact_force = Jc.T @ f.reshape(-1)
@@ -154,6 +154,12 @@ def torques(m: mjx.Model, d: mjx.Data, idx, sole, momentum_rate, cop, mass, stan
   cop = jnp.sum(f[:, 2:] * corners[:, :2], axis=0) / jnp.maximum(jnp.sum(f[:, 2]), 1e-6)
   return (M @ qacc + h - contact_force)[dadr], jnp.sum(f, axis=0) - gravity, cop, dist
 
+
+# Newton steps of the contact QP a control step (its default is 16). Its certificate held
+# in every control step of 64 rollouts of 2.5 s (pushes of 0–400 N in every direction,
+# falls included) from 6 steps on; `tests/test_contact.py` checks this budget on random
+# loads with whole feet down, harder than those.
+CONTACT_ITERATIONS = 10
 
 SWING_KP, SWING_KD = 400.0, 40.0     # 1/s², 1/s: the swing foot's position
 LEVEL_KP, LEVEL_KD = 400.0, 40.0     # the swing foot's orientation (kept level, yaw 0), and
