@@ -220,7 +220,7 @@ def terms_at(problem: Problem, gains, free):
 def make_loss(model: str = "lip", **options):
   """(loss, params0): `loss(params)` the scalar loss of a `Gains` pytree in natural units,
   `params0` the paper's gains. Options: `make_problem`'s (defaults `DEFAULTS`: the
-  reduced-order model 24 seeded training pushes over 2.5 s, the humanoid 4 over 0.75 s
+  reduced-order model 32 seeded training pushes over 2.5 s, the humanoid 8 over 1.5 s
   on the differentiable MJX configuration; float32). The humanoid's loss runs with x64
   off whatever the caller's setting."""
   problem = make_problem(model, **options)
