@@ -9,18 +9,26 @@ pivot as LAPACK's getrf does (partial pivoting), so they are as stable.
 import jax.numpy as jnp
 
 
+def _eliminate(work, steps):
+  """`steps` columns of Gaussian elimination with partial pivoting on `work` (r, c),
+  unrolled. Returns (the pivot rows, each from its diagonal on, and the trailing block
+  (r − steps, c − steps) still to reduce)."""
+  rows = work.shape[0]
+  pivots = []
+  for k in range(steps):
+    p = jnp.argmax(jnp.abs(work[:, 0]))
+    pivot = work[p]
+    work = jnp.where((jnp.arange(rows - k) == p)[:, None], work[0], work)  # row p takes the top's
+    pivots.append(pivot)
+    work = work[1:, 1:] - (work[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
+  return pivots, work
+
+
 def small_solve(a, b):
   """x with a x = b, a (n, n) small (the contact QP's 6 × 6): Gaussian elimination with
   partial pivoting, as LAPACK's getrf/getrs, unrolled over the columns."""
   n = a.shape[-1]
-  m = jnp.concatenate([a, b[:, None]], axis=1)  # the trailing block [a | b] still to reduce
-  pivots = []                                   # the rows of [U | y], each from its diagonal on
-  for k in range(n):
-    p = jnp.argmax(jnp.abs(m[:, 0]))
-    pivot = m[p]
-    m = jnp.where((jnp.arange(n - k) == p)[:, None], m[0], m)  # row p takes the old top row
-    pivots.append(pivot)
-    m = m[1:, 1:] - (m[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
+  pivots, _ = _eliminate(jnp.concatenate([a, b[:, None]], axis=1), n)  # rows of [U | y]
   x = []  # x_{n−1}, x_{n−2}, ...: back substitution
   for k in reversed(range(n)):
     row = pivots[k]
@@ -44,14 +52,8 @@ def equality_qp(H, g, E, e):
   if H.shape != (n, n) or g.shape != (n,) or e.shape != (m,) or not 0 < m <= n:
     raise ValueError(f"equality_qp: expected H (n, n), g (n,), E (m, n) with 0 < m ≤ n, e (m,); "
                      f"got H {H.shape}, g {g.shape}, E {E.shape}, e {e.shape}")
-  work = jnp.concatenate([E.T, jnp.eye(n, dtype=E.dtype)], axis=1)  # [Eᵀ | I], to reduce
-  pivots = []  # pivots[k]: [U[k, k:] | T[k]], the pivot row of step k
-  for k in range(m):
-    p = jnp.argmax(jnp.abs(work[:, 0]))
-    pivot = work[p]
-    work = jnp.where((jnp.arange(n - k) == p)[:, None], work[0], work)
-    pivots.append(pivot)
-    work = work[1:, 1:] - (work[1:, 0] / pivot[0])[:, None] * pivot[None, 1:]
+  # On [Eᵀ | I]; pivots[k] = [U[k, k:] | T[k]], the pivot row of step k.
+  pivots, work = _eliminate(jnp.concatenate([E.T, jnp.eye(n, dtype=E.dtype)], axis=1), m)
   w = []  # Uᵀ w = e, forward substitution
   for i in range(m):
     w.append((e[i] - sum(pivots[j][i - j] * w[j] for j in range(i))) / pivots[i][0])
