@@ -22,8 +22,8 @@ Realises the DCM law's momentum rate (Eq. 6/8) with joint torques:
    and, of those, best meet the pelvis's orientation PD (an acceleration) and
    a weak joint PD towards the stand pose (a least-squares problem under
    equalities, solved in the equalities' null space: `linalg.equality_qp`).
-   Then τ = M q̈ + h − J_cᵀ f on the actuated joints. The waist is left to take the moment the feet make, as
-   the pelvis is held.
+   Then τ = M q̈ + h − J_cᵀ f on the actuated joints. The waist is left to take
+   the moment the feet make, as the pelvis is held.
 
 `envs.humanoid.plant.HumanoidPlant` puts this under the closed loop. Pure JAX
 on `mjx.Data`; units N, N·m, m, rad, s.
