@@ -79,6 +79,30 @@ def test_equality_qp_in_float32_is_as_accurate_as_lapack_on_the_kkt_system(equal
   assert ours.max() <= 2 * lapack.max(), (ours.max(), lapack.max())
 
 
+def test_equality_qp_derivatives_match_the_kkt_systems_and_central_differences():
+  """float64, along a random direction in (H, g, E, e), H's symmetric: forward mode
+  against forward mode through `jnp.linalg.solve` on the KKT system and against central
+  differences; reverse mode against forward mode (⟨ū, J v⟩ = ⟨Jᵀū, v⟩)."""
+  rng = np.random.default_rng(3)
+  with jax.enable_x64(True):
+    point = tuple(jnp.asarray(a[0]) for a in problems(rng, 1))
+    S = rng.normal(size=(N, N))
+    direction = (jnp.asarray(S + S.T),) + tuple(
+        jnp.asarray(rng.normal(size=a.shape)) for a in point[1:])
+    dense = lambda H, g, E, e: jnp.linalg.solve(
+        jnp.block([[H, E.T], [E, jnp.zeros((M, M), H.dtype)]]), jnp.concatenate([g, e]))[:N]
+    x, dx = jax.jvp(linalg.equality_qp, point, direction)
+    _, dx_dense = jax.jvp(dense, point, direction)
+    np.testing.assert_allclose(dx, dx_dense, atol=1e-10 * np.abs(dx_dense).max())
+    h = 1e-6
+    at = lambda s: linalg.equality_qp(*(p + s * d for p, d in zip(point, direction)))
+    np.testing.assert_allclose(dx, (at(h) - at(-h)) / (2 * h), atol=1e-6 * np.abs(dx).max())
+    u = jnp.asarray(rng.normal(size=N))
+    grads = jax.grad(lambda *p: u @ linalg.equality_qp(*p), argnums=(0, 1, 2, 3))(*point)
+    np.testing.assert_allclose(sum(jnp.sum(a * b) for a, b in zip(grads, direction)), u @ dx,
+                               rtol=1e-10)
+
+
 def test_equality_qp_with_as_many_equalities_as_unknowns_solves_them():
   rng = np.random.default_rng(2)
   E, e = rng.normal(size=(6, 6)), rng.normal(size=6)
