@@ -91,16 +91,21 @@ def test_equality_qp_derivatives_match_the_kkt_systems_and_central_differences()
         jnp.asarray(rng.normal(size=a.shape)) for a in point[1:])
     dense = lambda H, g, E, e: jnp.linalg.solve(
         jnp.block([[H, E.T], [E, jnp.zeros((M, M), H.dtype)]]), jnp.concatenate([g, e]))[:N]
-    x, dx = jax.jvp(linalg.equality_qp, point, direction)
-    _, dx_dense = jax.jvp(dense, point, direction)
-    np.testing.assert_allclose(dx, dx_dense, atol=1e-10 * np.abs(dx_dense).max())
-    h = 1e-6
-    at = lambda s: linalg.equality_qp(*(p + s * d for p, d in zip(point, direction)))
-    np.testing.assert_allclose(dx, (at(h) - at(-h)) / (2 * h), atol=1e-6 * np.abs(dx).max())
     u = jnp.asarray(rng.normal(size=N))
-    grads = jax.grad(lambda *p: u @ linalg.equality_qp(*p), argnums=(0, 1, 2, 3))(*point)
-    np.testing.assert_allclose(sum(jnp.sum(a * b) for a, b in zip(grads, direction)), u @ dx,
-                               rtol=1e-10)
+    h = 1e-6
+
+    @jax.jit
+    def derivatives(point, direction, u):
+      dx = jax.jvp(linalg.equality_qp, point, direction)[1]
+      at = lambda s: linalg.equality_qp(*(p + s * d for p, d in zip(point, direction)))
+      grads = jax.grad(lambda *p: u @ linalg.equality_qp(*p), argnums=(0, 1, 2, 3))(*point)
+      return (dx, jax.jvp(dense, point, direction)[1], (at(h) - at(-h)) / (2 * h),
+              sum(jnp.sum(a * b) for a, b in zip(grads, direction)))
+
+    dx, dx_dense, central, reverse = derivatives(point, direction, u)
+    np.testing.assert_allclose(dx, dx_dense, atol=1e-10 * np.abs(dx_dense).max())
+    np.testing.assert_allclose(dx, central, atol=1e-6 * np.abs(dx).max())
+    np.testing.assert_allclose(reverse, u @ dx, rtol=1e-10)
 
 
 def test_equality_qp_with_as_many_equalities_as_unknowns_solves_them():
