@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of benchmarks/RESULTS.md on one GPU, from the repository root:
 # the reactive-step QP, the reduced-order closed loop and its 1e7-rollout push map, the
-# MJX humanoid's full stack on MJX-JAX and MJX-Warp, and the 1e5-rollout humanoid map on
-# both backends. Needs a CUDA build of jax and `pip install ".[bench]"` (quadprog, qpax,
-# warp-lang).
+# MJX humanoid's full stack on MJX-JAX and MJX-Warp, the 1e5-rollout humanoid map on
+# both backends and the 1e6-rollout one on MJX-Warp. Needs a CUDA build of jax and
+# `pip install ".[bench]"` (quadprog, qpax, warp-lang).
 #
 #   bash benchmarks/gpu.sh [OUT]
 #
@@ -44,3 +44,4 @@ done
 for backend in jax warp; do
   map "map_humanoid_$backend" --config benchmarks/map_humanoid_1e5.json --backend "$backend"
 done
+map map_humanoid_1e6 --config benchmarks/map_humanoid_1e6.json --backend warp

@@ -879,10 +879,6 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   # bracket.
   u, dip = _cell_minimum(grid, values, slopes)
   cell = jnp.argmin(dip)
-  fu, gu, gap_u = evaluate(u[cell])
-  inside = (fu < values[k]) & jnp.isfinite(dip[cell])
-  l, x, r, fx, gx, gap = [jnp.where(inside, y, z) for y, z in zip(
-      (grid[cell], u[cell], grid[cell + 1], fu, gu, gap_u), triple)]
   # A bracket (l, x, r), F(x) least of the three, so a local minimum in it; where F'(x) > 0
   # there is one in (l, x), else in (x, r). Each step probes that side: the secant root of
   # F' through x and w (the last other point) where it falls inside and at most half the
@@ -890,17 +886,29 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
   # end, so the bracket keeps its property, and the bisections halve the side.
   # It stops where the side is 2 tol wide, or where F(x) is within x's gap of 0 (F ≥ 0:
   # x is then a least to the certificate's precision; F is flat there).
+  # The loop's first pass (count −1) probes the dip instead, and starts the search from
+  # the bracket it picks: one solve in the program for both.
   tol = jnp.maximum(max(TIMING_TOLERANCE, 16 * float(fin.eps)) * (hi - lo), 4 * fin.eps * hi)
   side_of = lambda x, g, l, r: (jnp.where(g > 0, l, x), jnp.where(g > 0, x, r))
-  far = jnp.where(gx > 0, l, r)   # the secant's second point: the side's far end
-  g_far = jnp.where(inside, jnp.where(gx > 0, slopes[cell], slopes[cell + 1]),
-                    jnp.where(gx > 0, slopes[near(k - 1)], slopes[near(k + 1)]))
-  start = dict(l=l, r=r, x=x, fx=fx, gx=gx, gap=gap, w=far, gw=g_far, before=hi - lo,
-               last=hi - lo, count=jnp.zeros((), jnp.int32))
+
+  def bracket(fu, gu, gap_u):
+    """The search's start, from the dip's probe: the cell where F there is below the
+    grid's least, else the grid's least and its neighbours."""
+    inside = (fu < values[k]) & jnp.isfinite(dip[cell])
+    l, x, r, fx, gx, gap = [jnp.where(inside, y, z) for y, z in zip(
+        (grid[cell], u[cell], grid[cell + 1], fu, gu, gap_u), triple)]
+    far = jnp.where(gx > 0, l, r)   # the secant's second point: the side's far end
+    g_far = jnp.where(inside, jnp.where(gx > 0, slopes[cell], slopes[cell + 1]),
+                      jnp.where(gx > 0, slopes[near(k - 1)], slopes[near(k + 1)]))
+    return dict(l=l, r=r, x=x, fx=fx, gx=gx, gap=gap, w=far, gw=g_far, before=hi - lo,
+                last=hi - lo, count=jnp.zeros((), jnp.int32))
+
+  start = {**bracket(*triple[3:]), "count": -jnp.ones((), jnp.int32)}
 
   def going(c):
     s0, s1 = side_of(c["x"], c["gx"], c["l"], c["r"])
-    return (c["count"] < TIMING_ITERATIONS) & (s1 - s0 > 2 * tol) & (c["fx"] > c["gap"])
+    return (c["count"] < 0) | ((c["count"] < TIMING_ITERATIONS) & (s1 - s0 > 2 * tol)
+                               & (c["fx"] > c["gap"]))
 
   def body(c):
     x, gx = c["x"], c["gx"]
@@ -909,20 +917,24 @@ def _solve_timing(problem: StepProblem, iterations, boundary) -> StepPlan:
     secant = x - gx * (x - c["w"]) / jnp.where(den != 0, den, 1.0)
     take = ((den != 0) & (secant > s0) & (secant < s1)
             & (jnp.abs(secant - x) < 0.5 * c["before"]))
-    u = jnp.where(take, secant, 0.5 * (s0 + s1))
+    u_next = jnp.where(take, secant, 0.5 * (s0 + s1))
     # At least `tol` from x, towards the side.
     toward = jnp.where(gx > 0, -1.0, 1.0).astype(dtype)
-    u = jnp.where(jnp.abs(u - x) < tol, x + toward * tol, u)
-    fu, gu, gap = evaluate(u)
+    u_next = jnp.where(jnp.abs(u_next - x) < tol, x + toward * tol, u_next)
+    first = c["count"] < 0
+    probe = jnp.where(first, u[cell], u_next)
+    fu, gu, gap = evaluate(probe)
     better = fu <= c["fx"]
-    left_of = u < x
-    l = jnp.where(better, jnp.where(left_of, c["l"], x), jnp.where(left_of, u, c["l"]))
-    r = jnp.where(better, jnp.where(left_of, x, c["r"]), jnp.where(left_of, c["r"], u))
-    return dict(l=l, r=r, x=jnp.where(better, u, x), fx=jnp.where(better, fu, c["fx"]),
-                gx=jnp.where(better, gu, gx), gap=jnp.where(better, gap, c["gap"]),
-                w=jnp.where(better, x, u), gw=jnp.where(better, gx, gu),
-                before=jnp.where(take, c["last"], s1 - s0), last=jnp.abs(u - x),
-                count=c["count"] + 1)
+    left_of = probe < x
+    l = jnp.where(better, jnp.where(left_of, c["l"], x), jnp.where(left_of, probe, c["l"]))
+    r = jnp.where(better, jnp.where(left_of, x, c["r"]), jnp.where(left_of, c["r"], probe))
+    searched = dict(l=l, r=r, x=jnp.where(better, probe, x),
+                    fx=jnp.where(better, fu, c["fx"]), gx=jnp.where(better, gu, gx),
+                    gap=jnp.where(better, gap, c["gap"]), w=jnp.where(better, x, probe),
+                    gw=jnp.where(better, gx, gu),
+                    before=jnp.where(take, c["last"], s1 - s0), last=jnp.abs(probe - x),
+                    count=c["count"] + 1)
+    return jax.tree.map(lambda a, b: jnp.where(first, a, b), bracket(fu, gu, gap), searched)
 
   best = jax.lax.while_loop(going, body, start)["x"]
   plan = _solve_fixed(fixed._replace(swing_time=best), iterations, boundary)

@@ -5,20 +5,21 @@ trajectory, PI law with the DOB) on the humanoid plant over the
 differentiable MJX configuration, float32, on short horizons. Checked here:
 the loss is a finite scalar; its forward-mode gradient (`tune.loss_and_grad`,
 what `fit` uses) points where central differences of the loss do; nothing
-goes NaN when a rollout falls; `run` writes its files, with the check on the
-true closed loop; bad input fails clearly.
+goes NaN when a rollout falls; `run` writes its files and hands the check
+what it should; bad input fails clearly.
 
 Compiled programs are shared: every humanoid problem here has B = 2 pushes
-over `HORIZON`, so the loss (`tune.simulate`), its derivatives
-(`tune.loss_and_grad`) and the check (`rollout.rollout` on the model's own solver)
-compile once each. Reverse mode is checked against forward mode and central differences
-on the reduced-order model (tests/test_tune.py): on the humanoid its program takes
-minutes to compile.
+over `HORIZON`, so the loss (`tune.simulate`) and its derivatives
+(`tune.loss_and_grad`) compile once each. Reverse mode is checked against forward mode
+and central differences on the reduced-order model (tests/test_tune.py): on the
+humanoid its program takes minutes to compile.
 """
 
+import importlib
 import json
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -138,7 +139,29 @@ def test_no_nan_where_a_rollout_falls(standing):
 
 
 @SLOW
-def test_run_writes_gains_results_and_the_check(tmp_path, standing):
+def test_run_writes_gains_results_and_the_check(tmp_path, standing, monkeypatch):
+  """`run` on the humanoid: the fit (the programs above), its files, and what it hands the
+  check and writes of it. The check itself (`tune.check`) runs here as a stand-in: its
+  rollouts on the humanoid's own solver are a program of their own, a minute to compile on
+  2 cores. The real check runs in tests/test_tune.py on the reduced-order model, and the
+  same rollouts on the humanoid in the experiments (tests/test_humanoid_step.py)."""
+  run_module = importlib.import_module("dcmjax.tune.run")  # `tune.run` is the function
+  calls = []
+
+  def check(candidates, model, **options):
+    calls.append((candidates, model, options))
+    pushes = tune.heldout_map(options["seed"], options["directions"], options["magnitudes"])
+    out = {"model": model, "horizon_s": float(options["horizon"]),
+           "heldout_map": {"directions": options["directions"],
+                           "magnitudes_N": [float(m) for m in options["magnitudes"]],
+                           "onsets_s": pushes[:, 2].tolist(),
+                           "durations_s": pushes[:, 3].tolist()}}
+    for k, name in enumerate(candidates):
+      out[name] = {"recovered": 0.5, "rms_dcm_error_m": 0.01 * (k + 1), "falls": k,
+                   "pushes": len(pushes), "fall_reasons": {}, "wall_s": 0.0}
+    return out
+
+  monkeypatch.setattr(run_module, "check", check)
   out = str(tmp_path / "tune")
   # x64 is on (conftest): the humanoid's parts run in float32 all the same.
   result = tune.run("humanoid", out, steps=1, n=2, horizon=HORIZON, progress=False,
@@ -152,18 +175,25 @@ def test_run_writes_gains_results_and_the_check(tmp_path, standing):
     assert np.isfinite(saved[key]), key
   # θ0, the 6-point trigger-margin scan and 1 step: 8 batches of 2.
   assert saved["rollouts"] == 16 and saved["train_final"] <= saved["train_initial"]
+  params = tune.load_gains(os.path.join(out, "gains.json"), controller.default_params())
+  # One check, on the humanoid (the humanoid's programs compile one at a time): the
+  # paper's gains and the tuned ones, on the map and horizon asked for.
+  ((candidates, model, options),) = calls
+  assert model == "humanoid" and list(candidates) == ["paper", "tuned"]
+  assert options == dict(seed=0, directions=2, magnitudes=(50.0,), horizon=0.5)
+  jax.tree.map(np.testing.assert_array_equal, candidates["paper"], controller.default_params())
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6), candidates["tuned"],
+               params)
   check = saved["check"]["humanoid"]
   assert check["horizon_s"] == 0.5 and check["heldout_map"]["directions"] == 2
-  for name in ("paper", "tuned"):
-    for key in ("recovered", "rms_dcm_error_m", "falls"):
-      assert np.isfinite(check[name][key]), (name, key)
-      assert saved["heldout_map"][name][key] == check[name][key]
-    assert 0.0 <= check[name]["recovered"] <= 1.0
-    assert check[name]["pushes"] == 2
+  assert np.isfinite(check["check_s"])
+  assert saved["heldout_map"]["horizon_s"] == 0.5
+  for k, name in enumerate(("paper", "tuned")):
+    assert saved["heldout_map"][name] == {"recovered": 0.5, "rms_dcm_error_m": 0.01 * (k + 1),
+                                          "falls": k}
   assert "gains.k_xi[2]" in saved["search_space"]
   with open(os.path.join(out, "gains.json")) as f:
     gains = json.load(f)
-  params = tune.load_gains(os.path.join(out, "gains.json"), controller.default_params())
   np.testing.assert_allclose(params.gains.k_xi, gains["gains"]["k_xi"], rtol=1e-6)
   assert result["model"] == "humanoid"
 
