@@ -360,8 +360,8 @@ def test_bad_comparison_input(tmp_path):
 
 def test_check_a_gains_file_on_the_other_plant(tmp_path):
   """The cross-check: a gains.json checked on the reduced-order model beside the paper's
-  gains (on the humanoid, `check` runs the rollouts of the experiments,
-  tests/test_humanoid_step.py, on a map of pushes)."""
+  gains. On the humanoid the tests do not run `check`: its rollouts there, with their
+  record, are those of the experiments (tests/test_humanoid_step.py)."""
   path = tmp_path / "gains.json"
   path.write_text(json.dumps({"gains": {"k_xi": [3.0, 3.0, 7.5]}, "dob": {"smoothing": 1.0}}))
   result = tune.check_gains_file(str(path), "lip", directions=MAP[0], magnitudes=MAP[1])
