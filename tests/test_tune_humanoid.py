@@ -141,10 +141,10 @@ def test_no_nan_where_a_rollout_falls(standing):
 @SLOW
 def test_run_writes_gains_results_and_the_check(tmp_path, standing, monkeypatch):
   """`run` on the humanoid: the fit (the programs above), its files, and what it hands the
-  check and writes of it. The check itself (`tune.check`) runs here as a stand-in: its
-  rollouts on the humanoid's own solver are a program of their own, a minute to compile on
-  2 cores. The real check runs in tests/test_tune.py on the reduced-order model, and the
-  same rollouts on the humanoid in the experiments (tests/test_humanoid_step.py)."""
+  check and writes of it. A stand-in takes the check's place (`tune.check`): its rollouts
+  on the humanoid's own solver are a program of their own, a minute to compile on 2 cores.
+  The real check runs in tests/test_tune.py on the reduced-order model, and rollouts with
+  their record on the humanoid in the experiments (tests/test_humanoid_step.py)."""
   run_module = importlib.import_module("dcmjax.tune.run")  # `tune.run` is the function
   calls = []
 
