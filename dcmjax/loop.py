@@ -15,8 +15,8 @@ and the controller's parameters. `dcmjax.rollout` scans it over a horizon,
      (`controller.feedback`);
   4. the monitor: `fall_reason`, the one fall test, and the step plan's
      flags; a robot that falls is frozen (its plant state stays the last one
-     before the fall), so nothing non-finite reaches an outcome, a map or a
-     gradient.
+     before the fall, in the leaves the plant's `frozen_leaves` names), so nothing
+     non-finite reaches an outcome, a map or a gradient.
 
 `dispatch` decides how the step QPs of a batch run: `gathered(group)` solves
 them only in the rows that ask, `group` rows at a time (a step starts in a
@@ -160,6 +160,17 @@ def _rows(mask, new, old):
   return jax.tree.map(pick, new, old)
 
 
+def _freeze(plant, mask, before, after):
+  """`before` in the rows of `mask`, else `after`, in every leaf of the plant state that the
+  plant's `frozen_leaves(state)` marks (all of them where it has none): its next step
+  recomputes the others from those."""
+  before_leaves, tree = jax.tree.flatten(before)
+  kept = (jax.tree.leaves(plant.frozen_leaves(before)) if hasattr(plant, "frozen_leaves")
+          else [True] * len(before_leaves))
+  return jax.tree.unflatten(tree, [_rows(mask, b, a) if k else a for k, b, a in zip(
+      kept, before_leaves, jax.tree.leaves(after))])
+
+
 def gathered(group: int):
   """A dispatch: `fn` on the rows that ask, `group` at a time (a `while_loop`)."""
   def dispatch(request, fn, ctrl, obs):
@@ -223,7 +234,7 @@ def step(plant, params: controller.ControllerParams, state: LoopState, dispatch,
   new_ctrl = jax.vmap(controller.feedback)(new_ctrl, new_plant.metrics.realised_rate)
   mon = jax.vmap(_watch, (None, None, 0, 0, 0, 0))(robot, limits, ctrl, mon, new_ctrl,
                                                     new_plant)
-  new_plant = _rows(mon.fell, plant_state, new_plant)
+  new_plant = _freeze(plant, mon.fell, plant_state, new_plant)
   record = jax.vmap(lambda p, c, cmd, fell: _record(plant, p, c, cmd, fell))(
       new_plant, new_ctrl, command, mon.fell)
   return LoopState(new_plant, new_ctrl, mon), record

@@ -8,8 +8,10 @@ A plant is an object with
   configuration(state)       -> (nq,) its generalised positions (what a video renders);
   config                     the keys it was made with (`make`'s);
 
-and the attributes `name`, `replan` (the closed loop's default for replanning
-the footstep during a swing), `sets_initial_state` (whether `reset` takes the
+optionally `frozen_leaves(state)` (the state's structure, a bool for each leaf: those a
+fallen robot keeps, `dcmjax.loop`, where its `step` recomputes the others from them;
+without it, every leaf); and the attributes `name`, `replan` (the closed loop's default
+for replanning the footstep during a swing), `sets_initial_state` (whether `reset` takes the
 scenario's feet, CoM and contact, or only its pushes), `max_batch` (the most
 robots stepped together, or None), `render_model` (a `mujoco.MjModel`, or
 None) and `scope()` (the JAX configuration its programs run under, a context

@@ -589,6 +589,25 @@ def test_a_fall_is_recorded_and_nothing_non_finite_escapes():
   assert np.all(np.isfinite(np.asarray(rec.com[1])))
 
 
+def test_a_fallen_robot_keeps_the_leaves_its_plant_holds():
+  """`loop._freeze`: the state before the fall in the fallen rows, in the leaves the plant's
+  `frozen_leaves` marks; the rest, and every leaf of a row still up, as the step left
+  them."""
+
+  class Plant:  # keeps `a`, recomputes `b`
+    def frozen_leaves(self, state):
+      return {"a": True, "b": False}
+
+  before = {"a": jnp.zeros((3, 2)), "b": jnp.zeros(3)}
+  after = {"a": jnp.ones((3, 2)), "b": jnp.ones(3)}
+  fell = jnp.array([True, False, True])
+  out = loop._freeze(Plant(), fell, before, after)
+  np.testing.assert_array_equal(out["a"], [[0, 0], [1, 1], [0, 0]])
+  np.testing.assert_array_equal(out["b"], [1, 1, 1])
+  every = loop._freeze(object(), fell, before, after)   # none marked: every leaf
+  np.testing.assert_array_equal(every["b"], [0, 1, 0])
+
+
 def test_bad_rollout_input():
   with pytest.raises(ValueError, match="horizon"):
     rollout.rollout(PLANT, PARAMS, pushes([1.0], [0.0]), 0.0)

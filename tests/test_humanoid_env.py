@@ -114,6 +114,43 @@ def test_measured_momentum_rate_is_gravity_plus_push_in_free_fall(env, programs)
     humanoid.HumanoidEnv(env.model, substeps=0)
 
 
+def test_mjx_step_reads_only_the_integration_state(env, programs):
+  """What a fallen humanoid's freeze rests on (`HumanoidPlant.frozen_leaves`): `mjx.step`
+  from a state whose other `mjx.Data` fields are all NaN gives, bit for bit, the step from
+  the state itself, mid-push with the feet in contact, in every field it computes; the few it
+  does not compute (fluid forces, sensor-only quantities) it passes through. And
+  `frozen_leaves` keeps those fields and every leaf of the plant state outside `mjx.Data`."""
+  from mujoco import mjx
+  from envs.humanoid.env import INTEGRATION_STATE
+  reset, _ = programs
+  with jax.enable_x64(False):
+    d = reset(jax.random.key(0), quiet_stance(push.push(60.0, 0.4, onset=0.0, duration=0.25))).data
+    step = jax.jit(lambda d: mjx.step(env.mjx_model, d))
+    d = step(step(d))
+    nan = lambda x: jnp.full_like(x, jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    scrambled = jax.tree.map(nan, d).replace(**{f: getattr(d, f) for f in INTEGRATION_STATE})
+    assert np.isnan(np.asarray(scrambled.qfrc_bias)).all()
+    passed = 0
+    for (path, x), y, x0, y0 in zip(jax.tree_util.tree_leaves_with_path(step(d)),
+                                    *(map(np.asarray, jax.tree.leaves(t))
+                                      for t in (step(scrambled), d, scrambled))):
+      x = np.asarray(x)
+      through = np.array_equal(x, x0) and np.array_equal(y, y0, equal_nan=True)
+      passed += int(through and not np.array_equal(y, x))
+      if not through:
+        np.testing.assert_array_equal(y, x, err_msg=jax.tree_util.keystr(path))
+    assert 0 < passed <= 8
+  plant = humanoid.HumanoidPlant(env)
+  with plant.scope():
+    state = jax.eval_shape(plant.reset, jax.random.key(0), quiet_stance(push.push(0.0, 0.0)))
+  kept = plant.frozen_leaves(state)
+  data = kept.data.physics.data
+  assert all(all(jax.tree.leaves(getattr(data, f))) for f in INTEGRATION_STATE)
+  assert not any(jax.tree.leaves(data.replace(**{f: False for f in INTEGRATION_STATE})))
+  others = kept._replace(data=kept.data._replace(physics=kept.data.physics._replace(data=None)))
+  assert all(jax.tree.leaves(others))
+
+
 def test_another_humanoid_runs_through_its_spec(env):
   """A humanoid whose names differ (here thor_lite with every name changed) runs once a
   `HumanoidSpec` names its parts; the spec's names are what the plant reads."""

@@ -57,6 +57,14 @@ from envs.humanoid import mjx_adapter
 from envs.humanoid import model as humanoid_model
 
 
+# MuJoCo's integration state (mjSTATE_INTEGRATION, with the delay history): the fields of
+# `mjx.Data` that `mjx.step` reads. It recomputes every other field from them, or passes
+# it through unread (fluid forces, sensor-only quantities: tests/test_humanoid_env.py).
+INTEGRATION_STATE = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state",
+                     "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
+                     "mocap_quat", "userdata")
+
+
 class PhysicsState(NamedTuple):
   data: mjx.Data
   obs: Observation

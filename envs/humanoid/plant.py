@@ -28,7 +28,7 @@ from dcmjax.types import (Command, Robot, Scenario, apply_limits, command_suppor
 from envs.base import Info, Metrics, State
 from envs.humanoid import model as humanoid_model
 from envs.humanoid import wholebody
-from envs.humanoid.env import COP_MARGIN, IMPLS, HumanoidEnv, PhysicsState
+from envs.humanoid.env import COP_MARGIN, IMPLS, INTEGRATION_STATE, HumanoidEnv, PhysicsState
 
 
 # m, |CMP − CoP| per axis (x, y): the box the upper body measurably realises over 0.3 s
@@ -97,6 +97,18 @@ class HumanoidPlant:
   def configuration(self, state: State):
     """(nq,) qpos."""
     return state.data.physics.data.qpos
+
+  def frozen_leaves(self, state: State) -> State:
+    """The leaves of `state` a fallen robot keeps (`envs.base`): all but the fields of its
+    `mjx.Data` that `mjx.step` recomputes from MuJoCo's integration state
+    (`env.INTEGRATION_STATE`). A fallen robot's controller, whose torques are discarded,
+    reads those as its last step left them."""
+    kept = jax.tree.map(lambda _: True, state)
+    d = state.data.physics.data
+    flags = jax.tree.map(lambda _: False, d).replace(
+        **{f: jax.tree.map(lambda _: True, getattr(d, f)) for f in INTEGRATION_STATE})
+    physics = kept.data.physics._replace(data=flags)
+    return kept._replace(data=kept.data._replace(physics=physics))
 
   def _state(self, physics, metrics, lift, lift_time, down, held, held_yaw) -> State:
     obs = physics.obs
