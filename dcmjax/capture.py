@@ -171,13 +171,18 @@ def make_plant(config: CaptureConfig, max_batch: int | None = None):
   return envs.make(config.model, **options)
 
 
+# The plant's reset, jitted (one small program, not MJX's forward op by op) once for every
+# map of a process: plants of equal configuration share its compiled program.
+_reset = jax.jit(lambda plant, key, scenario: plant.reset(key, scenario))
+
+
 def resolve(config: CaptureConfig, max_batch: int | None = None):
   """(the config with every plant key the plant's value, the plant); ValueError naming a
   bad key. `max_batch`: as for `make_plant`."""
   plant = make_plant(config, max_batch)
   robot = plant.robot
-  with plant.scope():  # jitted: one small program, not MJX's forward op by op
-    feet = np.asarray(jax.jit(plant.reset)(jax.random.key(0), quiet_stance(
+  with plant.scope():
+    feet = np.asarray(_reset(plant, jax.random.key(0), quiet_stance(
         push_lib.push(0.0, 0.0, 0.0, 1.0))).obs.feet, float)
   foot = np.asarray(robot.foot, float)
   stance = (np.asarray(config.stance, float) if config.stance is not None else
