@@ -123,8 +123,9 @@ def test_mjx_step_reads_only_the_integration_state(env, programs):
   from mujoco import mjx
   from envs.humanoid.env import INTEGRATION_STATE
   reset, _ = programs
+  schedule = push.push(60.0, 0.4, onset=0.0, duration=0.25)  # as above: the same reset program
   with jax.enable_x64(False):
-    d = reset(jax.random.key(0), quiet_stance(push.push(60.0, 0.4, onset=0.0, duration=0.25))).data
+    d = reset(jax.random.key(0), quiet_stance(schedule)).data
     step = jax.jit(lambda d: mjx.step(env.mjx_model, d))
     d = step(step(d))
     nan = lambda x: jnp.full_like(x, jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x
