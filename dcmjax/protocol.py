@@ -23,6 +23,7 @@ failures (`dcmjax.loop.REASONS`); T, the push duration and the config.
 """
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -97,22 +98,32 @@ def _scenarios(pushes, onsets, duration):
   return scenarios._replace(push=schedule)
 
 
+@functools.cache
+def _first_plan():
+  """The loop's first control step's `controller.begin_step`, jitted once a process (plant
+  and parameters are its arguments, so equal plants share the compiled program)."""
+  import jax
+
+  from dcmjax import controller, loop
+
+  @functools.partial(jax.jit, static_argnames="max_steps")
+  def plan(plant, params, keys, scenarios, max_steps):
+    state = loop.init(plant, params, keys, scenarios, max_steps)
+    begin = jax.vmap(controller.begin_step, (None, None, 0, 0))
+    return begin(plant.robot, params, state.controller, state.plant.obs)
+  return plan
+
+
 def first_swing(plant, params, max_steps: int) -> float:
   """T, s: the swing the controller chooses for the protocol's step, from rest (the loop's
   first control step, `controller.begin_step`, before any push acts); ValueError if it
   finds no plan."""
   import jax
 
-  from dcmjax import controller, loop
-
   scenario = _scenarios(np.zeros((1, 2)), np.zeros(1), 1.0)
   with plant.scope():
-    @jax.jit
-    def plan(keys, scenarios):
-      state = loop.init(plant, params, keys, scenarios, max_steps)
-      begin = jax.vmap(controller.begin_step, (None, None, 0, 0))
-      return begin(plant.robot, params, state.controller, state.plant.obs)
-    ctrl = plan(jax.vmap(jax.random.key)(np.arange(1)), scenario)
+    ctrl = _first_plan()(plant, params, jax.vmap(jax.random.key)(np.arange(1)), scenario,
+                         max_steps)
   if not bool(ctrl.stepping[0]):
     raise ValueError("the controller finds no step from quiet stance (no_plan); the "
                      "protocol needs one")
