@@ -29,8 +29,10 @@ import math
 import os
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
+from dcmjax import controller, loop
 from dcmjax.config import ControllerConfig
 
 # name -> (direction, rad: world frame, the right foot the stance; Δv, m/s)
@@ -80,7 +82,6 @@ def _check(config: ProtocolConfig):
 def _scenarios(pushes, onsets, duration):
   """Quiet stance, a step on the right foot at t = 0, one push each: pushes (n, 2) of
   (force N, direction rad), onsets (n,) s."""
-  import jax
   import jax.numpy as jnp
 
   from dcmjax.types import RIGHT, quiet_stance
@@ -98,32 +99,23 @@ def _scenarios(pushes, onsets, duration):
   return scenarios._replace(push=schedule)
 
 
-@functools.cache
-def _first_plan():
-  """The loop's first control step's `controller.begin_step`, jitted once a process (plant
-  and parameters are its arguments, so equal plants share the compiled program)."""
-  import jax
-
-  from dcmjax import controller, loop
-
-  @functools.partial(jax.jit, static_argnames="max_steps")
-  def plan(plant, params, keys, scenarios, max_steps):
-    state = loop.init(plant, params, keys, scenarios, max_steps)
-    begin = jax.vmap(controller.begin_step, (None, None, 0, 0))
-    return begin(plant.robot, params, state.controller, state.plant.obs)
-  return plan
+@functools.partial(jax.jit, static_argnames="max_steps")
+def _first_plan(plant, params, keys, scenarios, max_steps):
+  """`controller.begin_step` at the loop's first control step, jitted once a process (plant
+  and parameters are arguments: equal plants share the compiled program)."""
+  state = loop.init(plant, params, keys, scenarios, max_steps)
+  begin = jax.vmap(controller.begin_step, (None, None, 0, 0))
+  return begin(plant.robot, params, state.controller, state.plant.obs)
 
 
 def first_swing(plant, params, max_steps: int) -> float:
   """T, s: the swing the controller chooses for the protocol's step, from rest (the loop's
   first control step, `controller.begin_step`, before any push acts); ValueError if it
   finds no plan."""
-  import jax
-
   scenario = _scenarios(np.zeros((1, 2)), np.zeros(1), 1.0)
   with plant.scope():
-    ctrl = _first_plan()(plant, params, jax.vmap(jax.random.key)(np.arange(1)), scenario,
-                         max_steps)
+    ctrl = _first_plan(plant, params, jax.vmap(jax.random.key)(np.arange(1)), scenario,
+                       max_steps)
   if not bool(ctrl.stepping[0]):
     raise ValueError("the controller finds no step from quiet stance (no_plan); the "
                      "protocol needs one")
@@ -176,7 +168,7 @@ def trials(config: ProtocolConfig) -> Trials:
 
 def run(config: ProtocolConfig, out_dir: str | None = None) -> dict:
   """Runs the protocol; returns (and writes to `out_dir`/summary.json) the summary."""
-  from dcmjax import loop, rollout
+  from dcmjax import rollout
 
   t = trials(config)
   with t.plant.scope():
